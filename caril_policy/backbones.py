@@ -1,0 +1,132 @@
+"""Image encoders for CARIL: torchvision ResNets (the paper: ResNet-50 on ImageNet) and a small PilotNet CNN.
+
+Each encoder is a sequence of *units* that can be frozen from the front: for ResNets the stem
+(conv1, bn1) followed by every residual block; for PilotNet its five convolutions. The paper froze
+Keras' first 120 ResNet-50 layers, i.e. the stem, stages 2-3 and three blocks of stage 4: 11 units.
+"""
+
+from pathlib import Path
+from urllib.error import URLError
+
+import torch
+import torchvision
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+BACKBONES: tuple[str, ...] = ("resnet50", "resnet18", "pilotnet")
+IMAGENET = "imagenet"
+IMAGENET_WEIGHTS = {
+    "resnet50": "ResNet50_Weights.IMAGENET1K_V1",
+    "resnet18": "ResNet18_Weights.IMAGENET1K_V1",
+}
+PAPER_FROZEN_UNITS = {"resnet50": 11}
+WEIGHT_FILE_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors")
+
+
+class Encoder(nn.Module):
+    """Image (B, 3, H, W) -> features (B, out_features); the first ``frozen_units`` units stay frozen.
+
+    Frozen units keep ``requires_grad=False`` and stay in eval mode (batch-norm statistics frozen too,
+    as Keras does for non-trainable layers).
+    """
+
+    def __init__(self, units: list[nn.Module], head: nn.Module, out_features: int, frozen_units: int):
+        super().__init__()
+        if not 0 <= frozen_units <= len(units):
+            raise ValueError(f"frozen_backbone_units must be in [0, {len(units)}], got {frozen_units}")
+        self.units = nn.ModuleList(units)
+        self.head = head
+        self.out_features = out_features
+        self.frozen_units = frozen_units
+        for unit in self.units[:frozen_units]:
+            unit.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> "Encoder":
+        super().train(mode)
+        for unit in self.units[: self.frozen_units]:
+            unit.eval()
+        return self
+
+    def forward(self, images: Tensor) -> Tensor:
+        x = images
+        for unit in self.units:
+            x = unit(x)
+        return self.head(x)
+
+
+def weights_name(backbone: str, weights: str | None) -> str | None:
+    """Resolve the ``"imagenet"`` alias to the backbone's torchvision weights name."""
+    if weights == IMAGENET:
+        if backbone not in IMAGENET_WEIGHTS:
+            raise ValueError(f"backbone {backbone!r} has no ImageNet weights; set pretrained_backbone_weights to null")
+        return IMAGENET_WEIGHTS[backbone]
+    return weights
+
+
+def is_weights_file(weights: str) -> bool:
+    """Whether a ``pretrained_backbone_weights`` value names a local file rather than torchvision weights."""
+    return weights.endswith(WEIGHT_FILE_SUFFIXES) or "/" in weights or Path(weights).exists()
+
+
+def check_weights(backbone: str, weights: str | None) -> None:
+    """Validate a ``pretrained_backbone_weights`` value for ``backbone`` without loading anything."""
+    if backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {backbone!r}; choose one of {BACKBONES}")
+    if backbone == "pilotnet" and weights is not None:
+        raise ValueError(f"pilotnet is trained from scratch; got pretrained_backbone_weights={weights!r}, use null")
+    name = weights_name(backbone, weights)
+    if name is None or is_weights_file(name):
+        return
+    try:
+        torchvision.models.get_weight(name)
+    except (ValueError, KeyError, AttributeError) as error:
+        raise ValueError(f"unknown torchvision weights {name!r}: {error}") from error
+    if name.split(".")[0].lower() != f"{backbone}_weights":
+        raise ValueError(f"weights {name!r} do not belong to backbone {backbone!r}")
+
+
+def build_encoder(backbone: str, image_shape: tuple[int, int, int], weights: str | None, frozen_units: int) -> Encoder:
+    """Build the encoder for (C, H, W) images, loading ``weights`` (torchvision name, "imagenet", file or None)."""
+    check_weights(backbone, weights)
+    if backbone == "pilotnet":
+        return _pilotnet(image_shape, frozen_units)
+    resnet = getattr(torchvision.models, backbone)(weights=None)
+    name = weights_name(backbone, weights)
+    if name is not None:
+        resnet.load_state_dict(_load_state_dict(name))
+    stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
+    blocks = [block for layer in (resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4) for block in layer]
+    head = nn.Sequential(resnet.avgpool, nn.Flatten())
+    return Encoder([stem, *blocks], head, resnet.fc.in_features, frozen_units)
+
+
+def _load_state_dict(weights: str) -> dict[str, Tensor]:
+    if is_weights_file(weights):
+        path = Path(weights).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"backbone weights file {path} does not exist")
+        if path.suffix == ".safetensors":
+            return load_file(path)
+        return torch.load(path, map_location="cpu", weights_only=True)
+    enum = torchvision.models.get_weight(weights)
+    try:
+        return enum.get_state_dict(progress=False, check_hash=True)
+    except (URLError, OSError, RuntimeError) as error:
+        raise RuntimeError(
+            f"could not fetch the torchvision weights {weights} from {enum.url} ({error}). Without network, "
+            "download that file elsewhere and pass its local path as pretrained_backbone_weights, or set "
+            "pretrained_backbone_weights to null to train from scratch."
+        ) from error
+
+
+def _pilotnet(image_shape: tuple[int, int, int], frozen_units: int) -> Encoder:
+    """The PilotNet / DAVE-2 convolutions (24-36-48 5x5 stride 2, 64-64 3x3), flattened."""
+    channels, height, width = image_shape
+    layout = [(channels, 24, 5, 2), (24, 36, 5, 2), (36, 48, 5, 2), (48, 64, 3, 1), (64, 64, 3, 1)]
+    units = [nn.Sequential(nn.Conv2d(c_in, c_out, k, s), nn.ReLU()) for c_in, c_out, k, s in layout]
+    size_h, size_w = height, width
+    for _, _, kernel, stride in layout:
+        size_h, size_w = (size_h - kernel) // stride + 1, (size_w - kernel) // stride + 1
+    if size_h < 1 or size_w < 1:
+        raise ValueError(f"images of {height}x{width} are too small for pilotnet (at least 61x61 pixels)")
+    return Encoder(units, nn.Flatten(), 64 * size_h * size_w, frozen_units)

@@ -1,0 +1,178 @@
+"""CarilConfig: the LeRobot configuration of the CARIL dual-head steering policy (registered as "caril")."""
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig
+from lerobot.utils.constants import ACTION
+
+from caril_policy.backbones import BACKBONES, IMAGENET, PAPER_FROZEN_UNITS, check_weights
+from caril_policy.correction import CORRECTION_MODES
+from caril_policy.scheduler import ExponentialDecaySchedulerConfig
+
+
+@PreTrainedConfig.register_subclass("caril")
+@dataclass
+class CarilConfig(PreTrainedConfig):
+    """Configuration of :class:`~caril_policy.modeling_caril.CarilPolicy`; paper values in brackets.
+
+    Inputs and outputs:
+        image_key: The camera feature to drive from. ``None`` uses the one image feature the dataset
+            declares (any name, e.g. ``observation.images.front`` or ``observation.image``); set it when
+            the dataset has several cameras. Other input features are ignored.
+        The action must be one steering value in action units (see :mod:`caril_policy.steering`).
+
+    Encoder and heads:
+        backbone: ``"resnet50"`` [paper], ``"resnet18"`` or ``"pilotnet"`` (small CNN for CPU training).
+        pretrained_backbone_weights: ``"imagenet"`` [paper] for the backbone's torchvision ImageNet
+            weights, a torchvision weights name (``"ResNet50_Weights.IMAGENET1K_V2"``), a local weights file
+            (the ``.pth`` torchvision downloads, or ``.safetensors``), or ``None`` to start from scratch.
+            Only used when a policy is created; loading a checkpoint never fetches them.
+        frozen_backbone_units: Leading backbone units kept frozen (ResNets: the stem, then each residual
+            block). ``None``: 11 for a pretrained resnet50 [paper: Keras' first 120 layers], else 0.
+        fc_dims: The shared fully connected layers after the encoder [256, 128].
+        head_dim: The hidden layer of each head [64].
+        dropout: Dropout after every hidden fully connected layer [0.3].
+        num_bins: Classification bins over [-1, 1] in model units [11].
+
+    Steering units (read from the training dataset's ``meta/caril.json`` when ``None``):
+        steering_scale: Action units -> model units factor before clipping to [-1, 1] [4].
+        steering_range_rad: The env's steering angle for action +-1; recorded so evaluators can rebuild
+            the driving world the data came from. Not used by the network.
+
+    Loss: ``regression_loss_weight * MSE + classification_loss_weight * cross-entropy`` [0.5, 0.5].
+
+    Correction (Algorithm 1, see :mod:`caril_policy.correction`):
+        correction_enabled: Apply the correction in ``select_action`` [True]. The diagnostics are
+            computed either way.
+        correction_tau [0.9], correction_low_confidence [0.5], correction_entropy_threshold [1.5],
+        correction_samples [10], correction_mode: ``"sampled"`` [paper code] or ``"expected"``.
+        correction_seed: Seed of the correction's random generator, re-seeded at every ``reset()``;
+            ``None`` uses torch's global generator.
+
+    Optimizer preset (used by lerobot-train unless ``--use_policy_training_preset=false``): Adam with
+    ``lr = optimizer_lr * optimizer_lr_decay_rate ** (step / optimizer_lr_decay_steps)``
+    [1e-5, 0.96, 10,000]; ``optimizer_weight_decay`` [0; the reference code's L2 0.01 on dense layers is
+    not in the paper].
+    """
+
+    n_obs_steps: int = 1
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    image_key: str | None = None
+
+    backbone: str = "resnet50"
+    pretrained_backbone_weights: str | None = IMAGENET
+    frozen_backbone_units: int | None = None
+    fc_dims: list[int] = field(default_factory=lambda: [256, 128])
+    head_dim: int = 64
+    dropout: float = 0.3
+    num_bins: int = 11
+
+    steering_scale: float | None = None
+    steering_range_rad: float | None = None
+
+    regression_loss_weight: float = 0.5
+    classification_loss_weight: float = 0.5
+
+    correction_enabled: bool = True
+    correction_tau: float = 0.9
+    correction_low_confidence: float = 0.5
+    correction_entropy_threshold: float = 1.5
+    correction_samples: int = 10
+    correction_mode: str = "sampled"
+    correction_seed: int | None = 0
+
+    optimizer_lr: float = 1e-5
+    optimizer_lr_decay_rate: float = 0.96
+    optimizer_lr_decay_steps: int = 10_000
+    optimizer_weight_decay: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {BACKBONES}")
+        check_weights(self.backbone, self.pretrained_backbone_weights)
+        if self.frozen_backbone_units is None:
+            pretrained = self.pretrained_backbone_weights is not None
+            self.frozen_backbone_units = PAPER_FROZEN_UNITS.get(self.backbone, 0) if pretrained else 0
+        elif self.frozen_backbone_units < 0:
+            raise ValueError(f"frozen_backbone_units must be >= 0, got {self.frozen_backbone_units}")
+        elif self.frozen_backbone_units > 0 and self.pretrained_backbone_weights is None:
+            raise ValueError("frozen_backbone_units > 0 without pretrained_backbone_weights freezes random features")
+        if self.num_bins < 2:
+            raise ValueError(f"num_bins must be at least 2, got {self.num_bins}")
+        if not 0.0 < self.correction_tau <= 1.0:
+            raise ValueError(f"correction_tau must be in (0, 1], got {self.correction_tau}")
+        if not 0.0 < self.correction_low_confidence <= 1.0:
+            raise ValueError(f"correction_low_confidence must be in (0, 1], got {self.correction_low_confidence}")
+        if self.correction_mode not in CORRECTION_MODES:
+            raise ValueError(f"unknown correction_mode {self.correction_mode!r}; choose one of {CORRECTION_MODES}")
+        if self.correction_samples < 1:
+            raise ValueError(f"correction_samples must be at least 1, got {self.correction_samples}")
+        if not (self.fc_dims and all(d > 0 for d in self.fc_dims) and self.head_dim > 0):
+            raise ValueError(f"fc_dims and head_dim must be positive, got {self.fc_dims} and {self.head_dim}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if min(self.regression_loss_weight, self.classification_loss_weight) < 0:
+            raise ValueError("loss weights must be non-negative")
+        if self.steering_scale is not None and self.steering_scale <= 0:
+            raise ValueError(f"steering_scale must be positive, got {self.steering_scale}")
+        if self.normalization_mapping.get("ACTION") is not NormalizationMode.IDENTITY:
+            raise ValueError(
+                "normalization_mapping['ACTION'] must be IDENTITY: steering_scale maps action units to model units"
+            )
+
+    @property
+    def image_feature_key(self) -> str:
+        """The input feature the policy drives from (see ``image_key``)."""
+        images = list(self.image_features)
+        if self.image_key is not None:
+            if self.image_key not in images:
+                raise ValueError(f"image_key {self.image_key!r} is not an image feature; image features: {images}")
+            return self.image_key
+        if not images:
+            raise ValueError(
+                f"CARIL drives from one camera image but no image feature was given "
+                f"(input features: {list(self.input_features or {})})"
+            )
+        if len(images) > 1:
+            raise ValueError(f"several image features {images}; choose one with --policy.image_key")
+        return images[0]
+
+    def validate_features(self) -> None:
+        image_shape = self.image_features[self.image_feature_key].shape
+        if len(image_shape) != 3 or image_shape[0] != 3:
+            raise ValueError(f"expected a (3, H, W) RGB image feature, got shape {tuple(image_shape)}")
+        action = (self.output_features or {}).get(ACTION)
+        if action is None or action.type is not FeatureType.ACTION or tuple(action.shape) != (1,):
+            shape = None if action is None else tuple(action.shape)
+            raise ValueError(
+                f"CARIL predicts one steering value: the action must be 1-dimensional steering, got shape {shape}"
+            )
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
+
+    def get_scheduler_preset(self) -> ExponentialDecaySchedulerConfig:
+        return ExponentialDecaySchedulerConfig(
+            decay_rate=self.optimizer_lr_decay_rate, decay_steps=self.optimizer_lr_decay_steps
+        )
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

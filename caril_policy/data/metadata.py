@@ -1,0 +1,248 @@
+"""Dataset conventions shared by ``caril-collect``, ``caril-prepare``, the cards and the policy.
+
+Schema of a raw CARIL dataset (LeRobotDataset v3, images stored as PNG inside parquet, no video):
+
+================================  =======  =======  ===============================================
+column                            dtype    shape    meaning
+================================  =======  =======  ===============================================
+``observation.images.<camera>``   image    (H,W,3)  the camera frame: the only policy input
+``action``                        float32  (1,)     expert steering at the visited state (the label),
+                                                    ACTION units (angle / steering range, [-1, 1])
+``executed_action``               float32  (1,)     what was executed: label + OU noise, clipped
+``ground_truth.pose``             float32  (3,)     x, y (m), heading (rad) of the ego vehicle
+``ground_truth.lane``             float32  (2,)     lateral offset (m), heading error (rad)
+``ground_truth.progress``         float32  (2,)     progress along the route (m), progress fraction
+``ground_truth.expert_steering``  float32  (1,)     expert steering angle in radians (not clipped)
+================================  =======  =======  ===============================================
+
+plus LeRobot's own ``timestamp``, ``frame_index``, ``episode_index``, ``index``, ``task_index``.
+Only ``observation.*`` keys reach a policy and only ``action*`` keys become its targets
+(``lerobot.utils.feature_utils.dataset_to_policy_features``), so no other column may start with
+``observation.`` or ``action``: the ground truth is there for analysis, never as an input.
+
+Prepared datasets (``caril-prepare``) add provenance columns:
+``source.episode_index`` (int64), ``source.frame_index`` (int64), ``source.flipped`` (bool).
+
+Steering is stored in ACTION units everywhere; the label scale is applied by the policy and only
+recorded here, in ``meta/caril.json`` (LeRobot's ``info.json`` drops unknown keys, while ``meta/``
+travels with the dataset to and from the Hub). The policy reads the top-level keys
+``steering_scale`` (float) and ``steering_range_rad`` (float) of that file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from caril_policy.steering import bin_edges, saturated_share, steering_labels
+
+CARIL_META_FILE = "meta/caril.json"
+CARIL_META_FORMAT = "caril-dataset/1"
+DEFAULT_NUM_BINS = 11
+PAPER_SCALE = 4.0
+
+IMAGE_KEY_PREFIX = "observation.images."
+ACTION_KEY = "action"
+EXECUTED_ACTION_KEY = "executed_action"
+POSE_KEY = "ground_truth.pose"
+LANE_KEY = "ground_truth.lane"
+PROGRESS_KEY = "ground_truth.progress"
+EXPERT_STEERING_KEY = "ground_truth.expert_steering"
+SOURCE_EPISODE_KEY = "source.episode_index"
+SOURCE_FRAME_KEY = "source.frame_index"
+SOURCE_FLIPPED_KEY = "source.flipped"
+
+QUANTILES = (0.01, 0.05, 0.10, 0.25, 0.50, 0.75, 0.90, 0.95, 0.99)
+
+# What each non-image column means; written into meta/caril.json and the dataset card.
+COLUMN_DOCS: dict[str, str] = {
+    ACTION_KEY: "expert steering label at the visited state, action units ([-1, 1], angle / steering range)",
+    EXECUTED_ACTION_KEY: "steering actually executed: label + Ornstein-Uhlenbeck noise, clipped to [-1, 1]",
+    POSE_KEY: "ego pose: x (m), y (m), heading (rad)",
+    LANE_KEY: "lateral offset from the lane centre (m), heading error to the lane (rad)",
+    PROGRESS_KEY: "distance driven along the route (m), fraction of the route completed",
+    EXPERT_STEERING_KEY: "expert steering angle in radians at the visited state (before clipping)",
+    SOURCE_EPISODE_KEY: "episode_index of the frame in the raw dataset it was taken from",
+    SOURCE_FRAME_KEY: "frame_index of the frame in the raw dataset it was taken from",
+    SOURCE_FLIPPED_KEY: "true for a horizontally mirrored copy (image columns reversed, signed values negated)",
+}
+
+# Columns whose sign flips when the image is mirrored left-right, and which of their components.
+# Pose and progress describe the source (unmirrored) world and are kept as they are.
+MIRRORED_COMPONENTS: dict[str, tuple[int, ...]] = {
+    ACTION_KEY: (0,),
+    EXECUTED_ACTION_KEY: (0,),
+    LANE_KEY: (0, 1),
+    EXPERT_STEERING_KEY: (0,),
+}
+
+_TASK_PREFIX = "Drive along the lane"
+_TASK_RE = re.compile(
+    r"^Drive along the lane \| town=(?P<town>[A-Za-z0-9_\-]+) \| route=(?P<route>[A-Za-z0-9_\-]+)$"
+)
+
+
+def image_key(camera: str) -> str:
+    return IMAGE_KEY_PREFIX + camera
+
+
+def build_task(town: str, route: str) -> str:
+    """The task string of an episode recorded in ``town`` on ``route``."""
+    for name, value in (("town", town), ("route", route)):
+        if not re.fullmatch(r"[A-Za-z0-9_\-]+", value):
+            raise ValueError(f"{name} {value!r} may only contain letters, digits, '_' and '-'")
+    return f"{_TASK_PREFIX} | town={town} | route={route}"
+
+
+def parse_task(task: str) -> tuple[str, str]:
+    """``(town, route)`` of a task string made by :func:`build_task`."""
+    match = _TASK_RE.match(task)
+    if match is None:
+        raise ValueError(f"not a CARIL task string: {task!r}")
+    return match["town"], match["route"]
+
+
+def raw_features(image_size: tuple[int, int], camera: str) -> dict[str, dict]:
+    """LeRobot feature spec of a raw CARIL dataset."""
+    height, width = image_size
+    return {
+        image_key(camera): {
+            "dtype": "image",
+            "shape": (height, width, 3),
+            "names": ["height", "width", "channels"],
+        },
+        ACTION_KEY: {"dtype": "float32", "shape": (1,), "names": ["steering"]},
+        EXECUTED_ACTION_KEY: {"dtype": "float32", "shape": (1,), "names": ["steering"]},
+        POSE_KEY: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "heading"]},
+        LANE_KEY: {"dtype": "float32", "shape": (2,), "names": ["lateral_offset", "heading_error"]},
+        PROGRESS_KEY: {"dtype": "float32", "shape": (2,), "names": ["progress", "progress_fraction"]},
+        EXPERT_STEERING_KEY: {"dtype": "float32", "shape": (1,), "names": ["expert_steering_rad"]},
+    }
+
+
+def provenance_features() -> dict[str, dict]:
+    """Columns ``caril-prepare`` adds to each frame."""
+    return {
+        SOURCE_EPISODE_KEY: {"dtype": "int64", "shape": (1,), "names": None},
+        SOURCE_FRAME_KEY: {"dtype": "int64", "shape": (1,), "names": None},
+        SOURCE_FLIPPED_KEY: {"dtype": "bool", "shape": (1,), "names": None},
+    }
+
+
+def camera_keys(features: dict[str, dict]) -> list[str]:
+    return [key for key, ft in features.items() if ft["dtype"] in ("image", "video")]
+
+
+# ----------------------------------------------------------------------------------------------
+# meta/caril.json
+
+
+def caril_metadata_path(root: str | Path) -> Path:
+    return Path(root) / CARIL_META_FILE
+
+
+def read_caril_metadata(root: str | Path) -> dict[str, Any]:
+    """The ``meta/caril.json`` of the dataset at ``root``.
+
+    Raises ``FileNotFoundError`` when the dataset has none and ``ValueError`` when it lacks the keys
+    the policy needs (``steering_scale``, ``steering_range_rad``).
+    """
+    path = caril_metadata_path(root)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: not a CARIL dataset (record one with caril-collect)")
+    with open(path) as f:
+        meta = json.load(f)
+    for key in ("steering_scale", "steering_range_rad"):
+        if not isinstance(meta.get(key), int | float) or not math.isfinite(meta[key]) or meta[key] <= 0:
+            raise ValueError(f"{path}: '{key}' must be a positive number, got {meta.get(key)!r}")
+    return meta
+
+
+def write_caril_metadata(root: str | Path, meta: dict[str, Any]) -> Path:
+    """Write ``meta`` to ``<root>/meta/caril.json`` atomically (a reader never sees half a file)."""
+    for key in ("steering_scale", "steering_range_rad"):
+        if key not in meta:
+            raise ValueError(f"CARIL metadata needs '{key}'")
+    path = caril_metadata_path(root)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(to_jsonable(meta), indent=2) + "\n"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".caril.", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def to_jsonable(value: Any) -> Any:
+    """Numpy / torch / Path values -> plain JSON types (recursively)."""
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, torch.Tensor):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+# ----------------------------------------------------------------------------------------------
+# label statistics
+
+
+def class_histogram(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NUM_BINS) -> list[int]:
+    """Counts per steering class of action-unit labels (bins and scale from ``caril_policy.steering``)."""
+    if len(action) == 0:
+        return [0] * num_bins
+    labels = steering_labels(
+        torch.from_numpy(np.asarray(action, dtype=np.float32)), scale, bin_edges(num_bins)
+    )
+    return torch.bincount(labels.flatten(), minlength=num_bins).tolist()
+
+
+def label_summary(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NUM_BINS) -> dict[str, Any]:
+    """Histogram, saturated shares and quantiles of action-unit labels, for ``meta/caril.json``."""
+    action = np.asarray(action, dtype=np.float32).reshape(-1)
+    tensor = torch.from_numpy(action)
+    summary: dict[str, Any] = {
+        "num_bins": num_bins,
+        "bin_edges": [round(float(e), 6) for e in bin_edges(num_bins)],
+        "class_histogram": class_histogram(action, scale, num_bins),
+    }
+    if len(action) == 0:
+        summary.update(saturated_share={}, label_quantiles={})
+        return summary
+    summary["saturated_share"] = {
+        "chosen_scale": saturated_share(tensor, scale),
+        "paper_scale_4": saturated_share(tensor, PAPER_SCALE),
+        "scale_1": saturated_share(tensor, 1.0),
+    }
+    absolute = np.abs(action)
+    summary["label_quantiles"] = {
+        **{f"q{round(q * 100):02d}": float(np.quantile(action, q)) for q in QUANTILES},
+        **{f"abs_q{round(q * 100):02d}": float(np.quantile(absolute, q)) for q in (0.5, 0.9, 0.99)},
+        "abs_max": float(absolute.max()),
+        "mean": float(action.mean()),
+        "std": float(action.std()),
+    }
+    return summary

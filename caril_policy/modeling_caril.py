@@ -1,0 +1,170 @@
+"""CarilPolicy: the LeRobot-facing policy around :class:`CarilNet`, the dual-head steering network.
+
+``select_action`` returns (B, 1) steering in the dataset's action units, corrected by Algorithm 1 when
+``config.correction_enabled``. After each call, ``policy.last_step`` (a :class:`CarilStep`) holds that
+step's raw regression, class probabilities and the :class:`~caril_policy.correction.CorrectionResult`
+(confidence, entropy, case, bins, corrected value), so evaluation loops and live displays read the very
+numbers the action was decided with.
+"""
+
+import contextvars
+import logging
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
+
+from caril_policy.backbones import build_encoder
+from caril_policy.configuration_caril import CarilConfig
+from caril_policy.correction import CorrectionResult, correct_steering
+from caril_policy.data.metadata import caril_metadata_path, read_caril_metadata
+from caril_policy.steering import bin_edges, steering_to_bin, to_action_units, to_model_units
+
+# Set while a checkpoint is being loaded: its weights replace the backbone's, so none are fetched.
+_LOADING_CHECKPOINT = contextvars.ContextVar("caril_loading_checkpoint", default=False)
+
+
+def _mlp(in_features: int, dims: list[int], dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for dim in dims:
+        layers += [nn.Linear(in_features, dim), nn.ReLU(), nn.Dropout(dropout)]
+        in_features = dim
+    return nn.Sequential(*layers)
+
+
+class CarilNet(nn.Module):
+    """Image -> (regression (B,), class logits (B, N)): encoder, shared FC layers, two heads."""
+
+    def __init__(self, config: CarilConfig, load_backbone_weights: bool = True):
+        super().__init__()
+        image_shape = tuple(config.image_features[config.image_feature_key].shape)
+        weights = config.pretrained_backbone_weights if load_backbone_weights else None
+        self.encoder = build_encoder(config.backbone, image_shape, weights, config.frozen_backbone_units)
+        self.trunk = _mlp(self.encoder.out_features, config.fc_dims, config.dropout)
+        self.regression_head = nn.Sequential(
+            _mlp(config.fc_dims[-1], [config.head_dim], config.dropout), nn.Linear(config.head_dim, 1)
+        )
+        self.classification_head = nn.Sequential(
+            _mlp(config.fc_dims[-1], [config.head_dim], config.dropout),
+            nn.Linear(config.head_dim, config.num_bins),
+        )
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        features = self.trunk(self.encoder(images))
+        return self.regression_head(features).squeeze(-1), self.classification_head(features)
+
+
+@dataclass(frozen=True)
+class CarilStep:
+    """One ``select_action`` call: model-unit regression (B,), probabilities (B, N), the correction and
+    the returned action (B, 1) in action units."""
+
+    regression: Tensor
+    probs: Tensor
+    correction: CorrectionResult
+    action: Tensor
+
+
+class CarilPolicy(PreTrainedPolicy):
+    """Confidence-aware dual-head steering policy (CARIL)."""
+
+    config_class = CarilConfig
+    name = "caril"
+
+    def __init__(self, config: CarilConfig, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        _fill_steering_units(config, dataset_meta)
+        self.config = config
+        self.image_key = config.image_feature_key
+        self.model = CarilNet(config, load_backbone_weights=not _LOADING_CHECKPOINT.get())
+        self.register_buffer("bin_edges", bin_edges(config.num_bins), persistent=False)
+        self.last_step: CarilStep | None = None
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, *args, **kwargs) -> "CarilPolicy":
+        token = _LOADING_CHECKPOINT.set(True)
+        try:
+            return super().from_pretrained(*args, **kwargs)
+        finally:
+            _LOADING_CHECKPOINT.reset(token)
+
+    def get_optim_params(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def reset(self) -> None:
+        """Re-seed the correction's generator (when ``correction_seed`` is set) for a new episode."""
+        self._generator: torch.Generator | None = None
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Weighted MSE + cross-entropy loss; logs the MSE, the cross-entropy and the class accuracy."""
+        regression, logits = self.model(batch[self.image_key])
+        # LeRobotDataset yields a (1,)-shaped feature as a scalar, so the batch is (B,) or (B, 1).
+        target = to_model_units(batch[ACTION].reshape(-1), self.config.steering_scale)
+        labels = steering_to_bin(target, self.bin_edges)
+        mse = F.mse_loss(regression, target, reduction="none")
+        cross_entropy = F.cross_entropy(logits, labels, reduction="none")
+        loss = self.config.regression_loss_weight * mse + self.config.classification_loss_weight * cross_entropy
+        info = {
+            "mse": mse.mean().item(),
+            "cross_entropy": cross_entropy.mean().item(),
+            "accuracy": (logits.argmax(dim=1) == labels).float().mean().item(),
+        }
+        return (loss if reduction == "none" else loss.mean()), info
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """A chunk of one action, (B, 1, 1)."""
+        return self.select_action(batch).unsqueeze(1)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``."""
+        self.eval()
+        regression, logits = self.model(batch[self.image_key])
+        probs = logits.softmax(dim=1)
+        correction = correct_steering(
+            regression,
+            probs,
+            self.bin_edges,
+            tau=self.config.correction_tau,
+            low_confidence=self.config.correction_low_confidence,
+            entropy_threshold=self.config.correction_entropy_threshold,
+            n_samples=self.config.correction_samples,
+            mode=self.config.correction_mode,
+            generator=self._correction_generator(regression.device),
+        )
+        steering = correction.steering if self.config.correction_enabled else regression
+        action = to_action_units(steering, self.config.steering_scale).unsqueeze(1)
+        self.last_step = CarilStep(regression, probs, correction, action)
+        return action
+
+    def _correction_generator(self, device: torch.device) -> torch.Generator | None:
+        if self.config.correction_seed is None:
+            return None
+        if self._generator is None or self._generator.device != device:
+            self._generator = torch.Generator(device=device).manual_seed(self.config.correction_seed)
+        return self._generator
+
+
+def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
+    """Take ``steering_scale`` / ``steering_range_rad`` from the dataset's ``meta/caril.json`` when unset."""
+    recorded = {}
+    if dataset_meta is not None and caril_metadata_path(dataset_meta.root).is_file():
+        recorded = read_caril_metadata(dataset_meta.root)
+    for key in ("steering_scale", "steering_range_rad"):
+        value = recorded.get(key)
+        if getattr(config, key) is None:
+            setattr(config, key, value)
+        elif value is not None and value != getattr(config, key):
+            logging.warning("policy %s=%s differs from the dataset's recorded %s", key, getattr(config, key), value)
+    if config.steering_scale is None:
+        where = f"the dataset at {dataset_meta.root}" if dataset_meta is not None else "no dataset was given and it"
+        raise ValueError(
+            f"steering_scale is not set and {where} records none in meta/caril.json (written by caril-collect "
+            "and caril-prepare); pass --policy.steering_scale=<value> (paper: 4)"
+        )

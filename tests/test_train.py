@@ -1,0 +1,93 @@
+"""The real `lerobot-train` entry point trains, checkpoints, reloads and resumes the CARIL policy."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.utils.constants import ACTION
+
+from caril_policy import CarilPolicy
+from tests.synthetic import STEERING_SCALE
+
+LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
+CONFIGS = Path(__file__).parents[1] / "configs"
+
+
+def lerobot_train(*args: str) -> subprocess.CompletedProcess:
+    result = subprocess.run([LEROBOT_TRAIN, *args], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(scope="module")
+def trained(steering_dataset, tmp_path_factory) -> Path:
+    output = tmp_path_factory.mktemp("train") / "run"
+    lerobot_train(
+        "--dataset.repo_id=local/synthetic",
+        f"--dataset.root={steering_dataset.root}",
+        "--dataset.use_imagenet_stats=false",
+        "--policy.type=caril",
+        "--policy.backbone=pilotnet",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.optimizer_lr=1e-3",
+        "--policy.optimizer_lr_decay_steps=10",
+        "--steps=6",
+        "--save_freq=3",
+        "--batch_size=16",
+        "--num_workers=0",
+        f"--output_dir={output}",
+    )
+    return output
+
+
+def test_checkpoint_records_the_policy_the_scheduler_and_the_datasets_steering_units(trained):
+    checkpoint = trained / "checkpoints" / "000006"
+    config = json.loads((checkpoint / "pretrained_model" / "config.json").read_text())
+    assert config["type"] == "caril"
+    assert config["steering_scale"] == STEERING_SCALE and config["steering_range_rad"] == 0.6
+    train_config = json.loads((checkpoint / "pretrained_model" / "train_config.json").read_text())
+    assert train_config["scheduler"]["type"] == "exponential_decay"
+    assert train_config["optimizer"]["type"] == "adam"
+    scheduler = json.loads((checkpoint / "training_state" / "scheduler_state.json").read_text())
+    assert scheduler["last_epoch"] == 6
+    assert scheduler["_last_lr"][0] == pytest.approx(1e-3 * 0.96 ** (6 / 10))
+
+
+def test_checkpoint_reloads_identically_with_from_pretrained_and_make_policy(trained, steering_dataset):
+    path = trained / "checkpoints" / "last" / "pretrained_model"
+    direct = CarilPolicy.from_pretrained(path)
+    config = PreTrainedConfig.from_pretrained(path)
+    config.pretrained_path = path
+    factory = make_policy(config, ds_meta=steering_dataset.meta)
+    assert isinstance(factory, CarilPolicy)
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(path))
+    frames = [steering_dataset[i] for i in range(8)]
+    batch = preprocessor({key: torch.stack([f[key] for f in frames]) for key in direct.config.input_features})
+    actions = [postprocessor(policy.select_action(batch)) for policy in (direct, factory)]
+    assert actions[0].shape == (8, 1)
+    assert torch.equal(actions[0], actions[1])
+    assert torch.equal(direct.last_step.probs, factory.last_step.probs)
+    loss, _ = factory.forward({**batch, ACTION: torch.stack([f[ACTION] for f in frames])})
+    assert torch.isfinite(loss)
+
+
+def test_resume_continues_the_schedule(trained):
+    config_path = trained / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    lerobot_train(f"--config_path={config_path}", "--resume=true", "--steps=9")
+    scheduler = json.loads((trained / "checkpoints" / "000009" / "training_state" / "scheduler_state.json").read_text())
+    assert scheduler["last_epoch"] == 9
+    assert scheduler["_last_lr"][0] == pytest.approx(1e-3 * 0.96 ** (9 / 10))
+
+
+@pytest.mark.parametrize("name", ["train_quickstart.json", "train_paper.json"])
+def test_shipped_training_configs_parse(name):
+    config = TrainPipelineConfig.from_pretrained(str(CONFIGS / name))
+    assert config.policy.type == "caril"
