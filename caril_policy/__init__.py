@@ -4,6 +4,7 @@ Importing this package registers the "caril" policy, the "exponential_decay" LR 
 driving world's gym id and its LeRobot env config.
 """
 
+from caril_policy import sim
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.correction import CorrectionResult, correct_steering
 from caril_policy.modeling_caril import CarilNet, CarilPolicy, CarilStep
@@ -19,4 +20,5 @@ __all__ = [
     "ExponentialDecaySchedulerConfig",
     "correct_steering",
     "make_caril_pre_post_processors",
+    "sim",
 ]

@@ -1,0 +1,254 @@
+"""``CarilDrivingEnv``: one car following a route at constant speed, steering from a camera image.
+
+* Action ``Box(-1, 1, (1,))``: applied steering angle ``clip(action + disturbance, -1, 1) *
+  steering_range`` on a plain highway-env ``Vehicle`` (kinematic bicycle) at constant ``speed``,
+  integrated at ``SIMULATION_FREQUENCY`` Hz with the action held over the control step. The
+  disturbance is an Ornstein-Uhlenbeck process (``disturbance_theta``, ``disturbance_sigma``,
+  ``dt = 1 / policy_frequency``) drawn from a generator seeded at reset, so a seed fixes it whatever
+  the policy does; it is 0 when ``disturbance_sigma`` is 0.
+* Observation ``{"pixels": {camera: (H, W, 3) uint8}}`` (see :mod:`caril_policy.sim.camera`).
+* Reward: metres of route progress made this step.
+* Termination: goal reached (progress >= route length) or off the lane, i.e. ``|lateral offset| >
+  lane_width / 2 + lane_margin`` at the car centre; truncation at ``max_steps``.
+* Spawn: at route progress 0, lateral offset uniform in +-``initial_offset`` (bound clipped so the
+  whole car starts inside its lane), heading offset uniform in +-``initial_heading``.
+
+``info`` (reset and every step): ``position`` (x, y) [m], ``heading`` [rad, wrapped],
+``lateral_offset`` [m, > 0 right of the lane centre], ``heading_error`` [rad, car minus lane],
+``progress`` [m from the spawn], ``progress_fraction``, ``goal_reached``, ``off_road``, ``is_success``
+(goal reached on the lane), ``expert_steering`` [rad] and ``expert_action`` (its action-unit label,
+clipped to [-1, 1]) for the returned observation, ``applied_action`` (NaN at reset) and
+``disturbance`` (0 at reset).
+
+``render()`` (render_mode "rgb_array"): a (240, 480, 3) frame, the front camera beside the
+bird's-eye view with the car, for videos.
+"""
+
+import math
+from numbers import Integral, Real
+from typing import ClassVar
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from highway_env.road.road import Road
+from highway_env.utils import wrap_to_pi
+from highway_env.vehicle.kinematics import Vehicle
+
+from caril_policy.sim.camera import CAMERAS, BirdEyeCamera, FrontCamera, make_camera
+from caril_policy.sim.expert import OrnsteinUhlenbeckNoise, expert_steering
+from caril_policy.sim.raster import check_palette
+from caril_policy.sim.roads import Route, build_route, check_town_and_route
+
+SIMULATION_FREQUENCY = 20  # [Hz]
+RENDER_SIZE = (240, 240)  # each half of render()'s frame
+MAX_STEPS_SLACK = 1.5  # default max_steps: this times the steps the route takes at full speed, plus 20
+IMAGE_SIDES = (16, 1024)
+
+
+class RouteVehicle(Vehicle):
+    """A plain kinematic ``Vehicle`` whose lane is tracked along its route.
+
+    ``on_state_update`` follows the route's lane sequence (``route_point``, ``lane_index``, ``lane``)
+    instead of searching the whole network for the closest lane.
+    """
+
+    def __init__(self, road: Road, route: Route, position: np.ndarray, heading: float, speed: float):
+        super().__init__(road, position, heading, speed)
+        self.route = route
+        self.route_point = route.locate(self.position)
+        self._set_lane()
+
+    def on_state_update(self) -> None:
+        self.route_point = self.route.locate(self.position, self.route_point.lane)
+        self._set_lane()
+
+    def _set_lane(self) -> None:
+        self.lane_index = self.route.lane_indices[self.route_point.lane]
+        self.lane = self.route.lanes[self.route_point.lane]
+
+
+def _check_image_size(image_size) -> tuple[int, int]:
+    low, high = IMAGE_SIDES
+    try:
+        size = tuple(int(v) for v in image_size)
+        valid = len(size) == 2 and all(low <= v <= high and v == w for v, w in zip(size, image_size, strict=True))
+    except (TypeError, ValueError):
+        valid = False
+    if not valid:
+        raise ValueError(f"image_size must be (height, width), two integers from {low} to {high}; got {image_size!r}")
+    return size
+
+
+def _check_positive(**values) -> None:
+    for name, value in values.items():
+        if not (isinstance(value, Real) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def _check_non_negative(**values) -> None:
+    for name, value in values.items():
+        if not (isinstance(value, Real) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a non-negative number, got {value!r}")
+
+
+class CarilDrivingEnv(gym.Env):
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        town: str = "town_a",
+        route: str = "two_turn",
+        image_size: tuple[int, int] = (160, 160),
+        camera: str = "front",
+        palette: str = "default",
+        speed: float = 8.0,
+        policy_frequency: int = 10,
+        steering_range: float = math.pi / 4,
+        lane_margin: float = 0.0,
+        max_steps: int | None = None,
+        initial_offset: float = 0.5,
+        initial_heading: float = 0.0,
+        disturbance_sigma: float = 0.0,
+        disturbance_theta: float = 0.15,
+        render_mode: str | None = None,
+    ):
+        check_town_and_route(town, route)
+        image_size = _check_image_size(image_size)
+        if camera not in CAMERAS:
+            raise ValueError(f"unknown camera {camera!r}; valid choices: {', '.join(CAMERAS)}")
+        check_palette(palette)
+        _check_positive(speed=speed, steering_range=steering_range)
+        if speed > Vehicle.MAX_SPEED:
+            raise ValueError(f"speed must be at most {Vehicle.MAX_SPEED} m/s, got {speed!r}")
+        if not (isinstance(policy_frequency, Integral) and policy_frequency >= 1):
+            raise ValueError(f"policy_frequency must be a positive integer, got {policy_frequency!r}")
+        if steering_range > math.pi / 2:
+            raise ValueError(f"steering_range must be at most pi/2, got {steering_range!r}")
+        _check_non_negative(
+            lane_margin=lane_margin,
+            initial_offset=initial_offset,
+            initial_heading=initial_heading,
+            disturbance_sigma=disturbance_sigma,
+            disturbance_theta=disturbance_theta,
+        )
+        if max_steps is not None and not (isinstance(max_steps, Integral) and max_steps >= 1):
+            raise ValueError(f"max_steps must be None or a positive integer, got {max_steps!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"unknown render_mode {render_mode!r}; valid choices: None, rgb_array")
+
+        cv2.setNumThreads(1)  # threads buy nothing for these small warps and oversubscribe parallel workers
+        self.town, self.route_name, self.palette, self.camera_name = town, route, palette, camera
+        self.image_size = image_size
+        self.speed = float(speed)
+        self.policy_frequency = int(policy_frequency)
+        self.steering_range = float(steering_range)
+        self.lane_margin = float(lane_margin)
+        self.initial_offset = float(initial_offset)
+        self.initial_heading = float(initial_heading)
+        self.disturbance_sigma = float(disturbance_sigma)
+        self.disturbance_theta = float(disturbance_theta)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": self.policy_frequency}
+
+        self.route = build_route(town, route)
+        self._substeps = max(1, round(SIMULATION_FREQUENCY / policy_frequency))
+        self._dt = 1.0 / (policy_frequency * self._substeps)
+        step_length = self.speed / policy_frequency
+        self.max_steps = (
+            int(max_steps) if max_steps else math.ceil(MAX_STEPS_SLACK * self.route.length / step_length) + 20
+        )
+        self.camera = make_camera(camera, town, route, palette, image_size)
+        self._video_cameras: tuple[FrontCamera, BirdEyeCamera] | None = None
+        self._reference = self.route.centre_line()
+        self.road = Road(network=self.route.network)
+
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        image_space = spaces.Box(0, 255, (*image_size, 3), np.uint8)
+        self.observation_space = spaces.Dict({"pixels": spaces.Dict({camera: image_space})})
+        self.vehicle: RouteVehicle | None = None
+        self.disturbance: OrnsteinUhlenbeckNoise | None = None
+        self._steps = 0
+
+    @property
+    def route_length(self) -> float:
+        """Metres from the spawn to the goal along the lane centre."""
+        return self.route.length
+
+    def reference_path(self) -> np.ndarray:
+        """(M, 2) lane-centre points at most 0.5 m apart, from the spawn's lane-centre point to the goal."""
+        return self._reference.copy()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``options`` is accepted and unused."""
+        super().reset(seed=seed)
+        inside = max((self.route.lane_width - Vehicle.WIDTH) / 2, 0.0)
+        bound = min(self.initial_offset, inside)
+        offset = self.np_random.uniform(-bound, bound)
+        heading = self.route.heading_at(0.0) + self.np_random.uniform(-self.initial_heading, self.initial_heading)
+        disturbance_rng = np.random.default_rng(self.np_random.integers(2**63))
+        self.disturbance = OrnsteinUhlenbeckNoise(
+            self.disturbance_theta, self.disturbance_sigma, 1.0 / self.policy_frequency, disturbance_rng
+        )
+        self.vehicle = RouteVehicle(self.road, self.route, self.route.position(0.0, offset), heading, self.speed)
+        self.road.vehicles = [self.vehicle]
+        self._steps = 0
+        return self._observe(), self._info(applied_action=math.nan, disturbance=0.0)
+
+    def step(self, action):
+        reward, terminated, truncated, info = self._simulate(action)
+        return self._observe(), reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        if self._video_cameras is None:
+            self._video_cameras = (
+                make_camera("front", self.town, self.route_name, self.palette, RENDER_SIZE),
+                make_camera("bev", self.town, self.route_name, self.palette, RENDER_SIZE),
+            )
+        position, heading = self.vehicle.position, self.vehicle.heading
+        return np.concatenate([camera.render(position, heading) for camera in self._video_cameras], axis=1)
+
+    def _simulate(self, action) -> tuple[float, bool, bool, dict]:
+        """``step`` without the observation: apply the action, integrate, and report."""
+        values = np.asarray(action, dtype=np.float64).reshape(-1)
+        if values.shape != (1,) or not np.isfinite(values[0]):
+            raise ValueError(f"action must be one finite steering value, got {action!r}")
+        disturbance = self.disturbance.sample()
+        applied = min(max(float(values[0]) + disturbance, -1.0), 1.0)
+        previous = self.vehicle.route_point.progress
+        self.vehicle.act({"steering": applied * self.steering_range, "acceleration": 0.0})
+        for _ in range(self._substeps):
+            self.vehicle.step(self._dt)
+        self._steps += 1
+        info = self._info(applied_action=applied, disturbance=disturbance)
+        terminated = info["goal_reached"] or info["off_road"]
+        truncated = not terminated and self._steps >= self.max_steps
+        return self.vehicle.route_point.progress - previous, terminated, truncated, info
+
+    def _observe(self) -> dict:
+        image = self.camera.render(self.vehicle.position, self.vehicle.heading)
+        return {"pixels": {self.camera_name: image}}
+
+    def _info(self, applied_action: float, disturbance: float) -> dict:
+        vehicle, point = self.vehicle, self.vehicle.route_point
+        goal_reached = point.progress >= self.route.length
+        off_road = abs(point.lateral) > self.route.lane_width / 2 + self.lane_margin
+        expert = expert_steering(self.route, vehicle.position, vehicle.heading, vehicle.speed, point.lane)
+        return {
+            "position": vehicle.position.copy(),
+            "heading": float(wrap_to_pi(vehicle.heading)),
+            "lateral_offset": point.lateral,
+            "heading_error": float(wrap_to_pi(vehicle.heading - vehicle.lane.heading_at(point.longitudinal))),
+            "progress": point.progress,
+            "progress_fraction": min(max(point.progress / self.route.length, 0.0), 1.0),
+            "goal_reached": goal_reached,
+            "off_road": off_road,
+            "is_success": goal_reached and not off_road,
+            "expert_steering": expert,
+            "expert_action": min(max(expert / self.steering_range, -1.0), 1.0),
+            "applied_action": applied_action,
+            "disturbance": disturbance,
+        }
