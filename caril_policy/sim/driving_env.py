@@ -41,6 +41,7 @@ from caril_policy.sim.expert import OrnsteinUhlenbeckNoise, expert_steering
 from caril_policy.sim.raster import check_palette
 from caril_policy.sim.roads import Route, build_route, check_town_and_route
 
+ENV_ID = "caril/Driving-v0"
 SIMULATION_FREQUENCY = 20  # [Hz]
 RENDER_SIZE = (240, 240)  # each half of render()'s frame
 MAX_STEPS_SLACK = 1.5  # default max_steps: this times the steps the route takes at full speed, plus 20
@@ -67,6 +68,11 @@ class RouteVehicle(Vehicle):
     def _set_lane(self) -> None:
         self.lane_index = self.route.lane_indices[self.route_point.lane]
         self.lane = self.route.lanes[self.route_point.lane]
+
+
+def default_max_steps(route_length: float, speed: float, policy_frequency: int) -> int:
+    """The time limit when none is given: the route's steps at full speed times MAX_STEPS_SLACK, plus 20."""
+    return math.ceil(MAX_STEPS_SLACK * route_length * policy_frequency / speed) + 20
 
 
 def _check_image_size(image_size) -> tuple[int, int]:
@@ -155,10 +161,7 @@ class CarilDrivingEnv(gym.Env):
         self.route = build_route(town, route)
         self._substeps = max(1, round(SIMULATION_FREQUENCY / policy_frequency))
         self._dt = 1.0 / (policy_frequency * self._substeps)
-        step_length = self.speed / policy_frequency
-        self.max_steps = (
-            int(max_steps) if max_steps else math.ceil(MAX_STEPS_SLACK * self.route.length / step_length) + 20
-        )
+        self.max_steps = int(max_steps or default_max_steps(self.route.length, self.speed, self.policy_frequency))
         self.camera = make_camera(camera, town, route, palette, image_size)
         self._video_cameras: tuple[FrontCamera, BirdEyeCamera] | None = None
         self._reference = self.route.centre_line()
