@@ -124,7 +124,8 @@ class CarilPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``."""
-        self.eval()
+        if self.training:  # dropout off; eval() walks every module, so only call it when needed
+            self.eval()
         regression, logits = self.model(batch[self.image_key])
         probs = logits.softmax(dim=1)
         correction = correct_steering(

@@ -1,0 +1,66 @@
+"""Route similarity (the paper's Frechet, DTW, area between curves, curve length) and driving metrics.
+
+Shape metrics compare the driven trajectory with the lane centre line from the spawn point to the goal,
+both trimmed at the goal and resampled by arc length to ``n_points`` points, so numbers do not depend
+on speed or control rate, DTW is comparable across runs (it is a sum over the fixed count of points)
+and similaritymeasures' quadratic algorithms stay fast. The reference is passed as similaritymeasures'
+``exp_data`` and the trajectory as ``num_data``.
+"""
+
+import numpy as np
+import similaritymeasures
+
+SHAPE_METRICS = ("frechet", "dtw", "area", "curve_length")
+DEFAULT_POINTS = 200
+
+
+def resample_by_arc_length(curve: np.ndarray, n_points: int) -> np.ndarray:
+    """``n_points`` points equally spaced along the polyline ``curve`` (M, 2), its ends included."""
+    curve = np.asarray(curve, dtype=np.float64)
+    if curve.ndim != 2 or curve.shape[1] != 2 or len(curve) < 2:
+        raise ValueError(f"expected a polyline of shape (M >= 2, 2), got {curve.shape}")
+    steps = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    keep = np.concatenate([[True], steps > 1e-9])  # repeated points would stall the interpolation
+    curve, arc = curve[keep], np.concatenate([[0.0], np.cumsum(steps[keep[1:]])])
+    if arc[-1] <= 0:
+        return np.repeat(curve[:1], n_points, axis=0)
+    targets = np.linspace(0.0, arc[-1], n_points)
+    return np.stack([np.interp(targets, arc, curve[:, i]) for i in range(2)], axis=1)
+
+
+def trim_at_goal(trajectory: np.ndarray, progress: np.ndarray, route_length: float) -> np.ndarray:
+    """The trajectory up to the first step whose route progress reaches the goal (all of it if none does)."""
+    reached = np.flatnonzero(np.asarray(progress) >= route_length)
+    return trajectory if reached.size == 0 else trajectory[: reached[0] + 1]
+
+
+def route_similarity(trajectory: np.ndarray, reference: np.ndarray, n_points: int = DEFAULT_POINTS) -> dict[str, float]:
+    """Frechet, DTW, area between curves and curve-length measure of a (goal-trimmed) trajectory against
+    its reference."""
+    driven = resample_by_arc_length(trajectory, n_points)
+    ideal = resample_by_arc_length(reference, n_points)
+    distance, _ = similaritymeasures.dtw(ideal, driven)
+    return {
+        "frechet": float(similaritymeasures.frechet_dist(ideal, driven)),
+        "dtw": float(distance),
+        "area": float(similaritymeasures.area_between_two_curves(ideal, driven)),
+        "curve_length": float(similaritymeasures.curve_length_measure(ideal, driven)),
+    }
+
+
+def driving_metrics(
+    lateral_offset: np.ndarray, applied_steering: np.ndarray, cases: np.ndarray, off_road: bool, completion: float
+) -> dict[str, float]:
+    """Tracking, departure, completion, smoothness (mean |change of applied steering| per step) and the
+    share of steps in each correction case."""
+    lateral = np.abs(lateral_offset)
+    smoothness = float(np.abs(np.diff(applied_steering)).mean()) if len(applied_steering) > 1 else 0.0
+    shares = {f"case{case}_share": float(np.mean(cases == case)) for case in (1, 2, 3, 4)}
+    return {
+        "mean_abs_lateral": float(lateral.mean()),
+        "max_abs_lateral": float(lateral.max()),
+        "departure": float(off_road),
+        "completion": float(completion),
+        "steering_change": smoothness,
+        **shares,
+    }
