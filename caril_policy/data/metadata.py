@@ -85,9 +85,7 @@ MIRRORED_COMPONENTS: dict[str, tuple[int, ...]] = {
 }
 
 _TASK_PREFIX = "Drive along the lane"
-_TASK_RE = re.compile(
-    r"^Drive along the lane \| town=(?P<town>[A-Za-z0-9_\-]+) \| route=(?P<route>[A-Za-z0-9_\-]+)$"
-)
+_TASK_RE = re.compile(r"^Drive along the lane \| town=(?P<town>[A-Za-z0-9_\-]+) \| route=(?P<route>[A-Za-z0-9_\-]+)$")
 
 
 def image_key(camera: str) -> str:
@@ -214,9 +212,7 @@ def class_histogram(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NU
     """Counts per steering class of action-unit labels (bins and scale from ``caril_policy.steering``)."""
     if len(action) == 0:
         return [0] * num_bins
-    labels = steering_labels(
-        torch.from_numpy(np.asarray(action, dtype=np.float32)), scale, bin_edges(num_bins)
-    )
+    labels = steering_labels(torch.from_numpy(np.asarray(action, dtype=np.float32)), scale, bin_edges(num_bins))
     return torch.bincount(labels.flatten(), minlength=num_bins).tolist()
 
 
