@@ -30,6 +30,17 @@ system-deps:
 		|| echo "note: could not install ffmpeg; torchcodec will print a traceback and LeRobot falls back to PyAV"; \
 	else echo "note: install FFmpeg's shared libraries (Debian: apt-get install ffmpeg) for torchcodec"; fi
 
+# The whole experiment on local defaults: record, prepare, train (LeRobot's trainer), evaluate, report.
+demo: $(STAMP)
+	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --episodes 8 --workers 2 --overwrite
+	$(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --overwrite
+	rm -rf $(DEMO_DIR)/train
+	$(BIN)/lerobot-train --config_path=configs/train_quickstart.json \
+		--dataset.root=$(DEMO_DIR)/prepared/train --output_dir=$(DEMO_DIR)/train
+	$(BIN)/caril-eval --train-dir $(DEMO_DIR)/train --output $(DEMO_DIR)/eval --overwrite
+	@echo "report:  $(DEMO_DIR)/eval/report.md"
+	@echo "results: $(DEMO_DIR)/eval/results.json"
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .

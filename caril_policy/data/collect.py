@@ -130,7 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     noise = parser.add_argument_group("noise and starts")
     noise.add_argument("--noise-theta", type=float, default=0.15, help="OU mean reversion [1/s]")
     noise.add_argument(
-        "--noise-sigma", type=float, default=0.3, help="OU noise scale [action units / sqrt(s)]; 0 = pure expert"
+        "--noise-sigma",
+        type=float,
+        default=0.15,
+        help="OU noise scale [action units / sqrt(s)]; 0 = pure expert (0.3 leaves the lane in most episodes)",
     )
     noise.add_argument(
         "--initial-offset", type=float, default=0.5, help="max |lateral| spawn offset [m] (clipped to the lane)"

@@ -37,9 +37,9 @@ def plot_trajectories(routes: dict[str, dict[str, tuple[list[Trial], np.ndarray]
         ax.invert_yaxis()  # highway-env's y points down the screen
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-    axes[0][0].legend(loc="best", fontsize=8)
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     return _save(fig, path)
 
 
@@ -63,10 +63,11 @@ def plot_confidence(trials: dict[str, Trial], tau: float, title: str, path: Path
         bottom.plot(steps["step"], steps["regression"], color="tab:red", lw=0.8, label="regression [action]")
         bottom.plot(steps["step"], steps["applied_action"], color="tab:green", lw=0.8, label="applied [action]")
         bottom.set_xlabel("step")
-    axes[0][0].legend(loc="lower left", fontsize=7, ncol=2)
-    axes[1][0].legend(loc="lower left", fontsize=7)
+    handles = [h for ax in (axes[0][0], axes[1][0]) for h in ax.get_legend_handles_labels()[0]]
+    labels = [label for ax in (axes[0][0], axes[1][0]) for label in ax.get_legend_handles_labels()[1]]
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, markerscale=2)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     return _save(fig, path)
 
 
@@ -91,8 +92,11 @@ def write_camera_gif(trial: Trial, path: Path, size: int = 192, every: int = 2, 
         cv2.rectangle(image, (6, 6), (size - 6, 18), (30, 30, 30), -1)
         color = (60, 200, 60) if confident >= 0.9 else (230, 170, 40) if confident >= 0.5 else (220, 60, 60)
         cv2.rectangle(image, (6, 6), (6 + int((size - 12) * confident), 18), color, -1)
-        text = f"conf {confident:.2f}  case {int(step['case'])}  steer {step['applied_action']:+.2f}"
-        cv2.putText(image, text, (6, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
+        lines = (f"confidence {confident:.2f}  case {int(step['case'])}", f"steering {step['applied_action']:+.2f}")
+        for row, text in enumerate(lines):
+            cv2.putText(
+                image, text, (6, 32 + 13 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA
+            )
         frames.append(Image.fromarray(image))
     path.parent.mkdir(parents=True, exist_ok=True)
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 * every / fps), loop=0)

@@ -43,6 +43,8 @@ from caril_policy.sim.roads import Route, build_route, check_town_and_route
 
 ENV_ID = "caril/Driving-v0"
 SIMULATION_FREQUENCY = 20  # [Hz]
+# Steering angle for action +-1: what caril-collect's automatic choice gives for its default noise.
+DEFAULT_STEERING_RANGE = math.radians(30)
 RENDER_SIZE = (240, 240)  # each half of render()'s frame
 MAX_STEPS_SLACK = 1.5  # default max_steps: this times the steps the route takes at full speed, plus 20
 IMAGE_SIDES = (16, 1024)
@@ -111,7 +113,7 @@ class CarilDrivingEnv(gym.Env):
         palette: str = "default",
         speed: float = 8.0,
         policy_frequency: int = 10,
-        steering_range: float = math.pi / 4,
+        steering_range: float = DEFAULT_STEERING_RANGE,
         lane_margin: float = 0.0,
         max_steps: int | None = None,
         initial_offset: float = 0.5,

@@ -8,14 +8,13 @@ without leaving the lane (``info["is_success"]``), and episode ``i`` is reset wi
 match the data the policy was trained on (the defaults match ``caril-collect``'s defaults).
 """
 
-import math
 from dataclasses import dataclass
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES
 
-from caril_policy.sim.driving_env import ENV_ID, default_max_steps
+from caril_policy.sim.driving_env import DEFAULT_STEERING_RANGE, ENV_ID, default_max_steps
 from caril_policy.sim.roads import build_route, check_town_and_route
 
 ENV_TYPE = "caril_driving"
@@ -35,7 +34,7 @@ class CarilDrivingEnvConfig(EnvConfig):
     camera: str = "front"
     palette: str = "default"
     speed: float = 8.0
-    steering_range: float = math.pi / 4
+    steering_range: float = DEFAULT_STEERING_RANGE
     lane_margin: float = 0.0
     initial_offset: float = 0.5
     initial_heading: float = 0.0
