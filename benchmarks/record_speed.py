@@ -40,7 +40,7 @@ def machine() -> str:
 
 
 def bare_loop(config: dict, plan: dict) -> tuple[int, float]:
-    from caril_policy.data.collect import drive, make_env
+    from caril_policy.data.dart import drive, make_env
 
     envs = {}
     frames = 0
@@ -67,6 +67,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from caril_policy.data import collect
+    from caril_policy.data.collection_plan import new_plan
     from caril_policy.data.metadata import read_caril_metadata
     from caril_policy.data.shards import Staging
 
@@ -80,7 +81,7 @@ def main() -> None:
         # the plan (episodes and seeds) of these settings, without recording anything
         parsed = collect.build_parser().parse_args(["--output", str(work / "plan"), *common])
         config = collect.resolve_config(parsed)
-        plan = collect.new_plan(config, Staging(work / "plan.collecting"), [], log=lambda *_: None)
+        plan = new_plan(config, Staging(work / "plan.collecting"), [], log=lambda *_: None)
 
         results = {"machine": machine(), "settings": " ".join(common)}
         best = math.inf

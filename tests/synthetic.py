@@ -1,8 +1,11 @@
-"""Small real LeRobotDatasets written to disk by the tests themselves."""
+"""Small real LeRobotDatasets written to disk by the tests themselves, and a tiny real policy."""
 
 import numpy as np
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.datasets import LeRobotDataset
 
+from caril_policy import CarilConfig, CarilPolicy, make_caril_pre_post_processors
 from caril_policy.data.metadata import write_caril_metadata
 
 STEERING_SCALE = 2.0
@@ -52,3 +55,17 @@ def write_steering_dataset(
     if caril_metadata:
         write_caril_metadata(root, {"steering_scale": STEERING_SCALE, "steering_range_rad": 0.6})
     return LeRobotDataset("local/synthetic", root=root)
+
+
+def pilotnet_policy(image_key: str = "observation.images.front", size: int = 64):
+    """An untrained ``size`` x ``size`` pilotnet CarilPolicy (scale 1, CPU) and its pre/post processors."""
+    config = CarilConfig(
+        backbone="pilotnet",
+        pretrained_backbone_weights=None,
+        device="cpu",
+        steering_scale=1.0,
+        input_features={image_key: PolicyFeature(FeatureType.VISUAL, (3, size, size))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))},
+    )
+    stats = {image_key: {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
+    return CarilPolicy(config), *make_caril_pre_post_processors(config, stats)

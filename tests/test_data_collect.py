@@ -15,6 +15,7 @@ from lerobot.datasets import LeRobotDataset
 
 from caril_policy.data import collect, prepare
 from caril_policy.data.cards import render_dataset_card
+from caril_policy.data.dart import make_env
 from caril_policy.data.metadata import (
     ACTION_KEY,
     EXECUTED_ACTION_KEY,
@@ -25,6 +26,7 @@ from caril_policy.data.metadata import (
     parse_task,
     read_caril_metadata,
 )
+from caril_policy.data.recording import TEST_INTERRUPT_ENV
 from caril_policy.data.shards import staging_dir_for
 from tests.test_data_support import decode_png, read_table
 
@@ -101,7 +103,7 @@ def test_caril_json(collected):
     config = caril["collection"]
     assert config["towns"] == ["town_a", "town_b"] and config["routes"] == ["straight", "one_turn"]
     assert config["episodes_per_route"] == 2 and config["seed"] == 7 and config["image_size"] == [32, 32]
-    assert config["noise"] == {"process": "ornstein-uhlenbeck", "theta": 0.15, "sigma": 0.3, "dt": 0.1}
+    assert config["noise"] == {"process": "ornstein-uhlenbeck", "theta": 0.15, "sigma": 0.15, "dt": 0.1}
     assert {"camera", "palette", "speed", "fps", "initial_offset_m", "initial_heading_deg"} <= set(config)
     seeds = [e["seed"] for e in caril["episodes_table"]]
     assert len(set(seeds)) == EPISODES
@@ -117,7 +119,7 @@ def test_action_is_the_expert_label_at_the_visited_state(collected):
     for episode in caril["episodes_table"]:
         frames = [r for r in rows if r["episode_index"] == episode["episode_index"]]
         assert [r["frame_index"] for r in frames] == list(range(episode["frames"]))
-        env = collect.make_env(caril["collection"], episode["town"], episode["route"], caril["steering_range_rad"])
+        env = make_env(caril["collection"], episode["town"], episode["route"], caril["steering_range_rad"])
         obs, info = env.reset(seed=episode["seed"])
         for row in frames:
             assert row[ACTION_KEY] == np.float32(info["expert_action"])
@@ -151,7 +153,7 @@ def test_no_noise_executes_the_expert(tmp_path):
 
 def test_hard_kill_keeps_finished_episodes_and_resume_completes(collected, tmp_path):
     out = tmp_path / "killed"
-    env = {**os.environ, collect.TEST_INTERRUPT_ENV: "KILL:3"}
+    env = {**os.environ, TEST_INTERRUPT_ENV: "KILL:3"}
     command = [sys.executable, "-m", "caril_policy.data.collect", "--output", str(out), *BASE, "--workers", "2"]
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == -9, result.stderr[-2000:]
@@ -169,9 +171,9 @@ def test_hard_kill_keeps_finished_episodes_and_resume_completes(collected, tmp_p
 
 def test_ctrl_c_then_resume(collected, tmp_path, monkeypatch, capsys):
     out = tmp_path / "interrupted"
-    monkeypatch.setenv(collect.TEST_INTERRUPT_ENV, "INT:2")
+    monkeypatch.setenv(TEST_INTERRUPT_ENV, "INT:2")
     assert run(out) == 130
-    monkeypatch.delenv(collect.TEST_INTERRUPT_ENV)
+    monkeypatch.delenv(TEST_INTERRUPT_ENV)
     assert "rerun the same command with --resume" in capsys.readouterr().err
     staging = staging_dir_for(out)
     assert len(list((staging / "shards").iterdir())) >= 2 and not out.exists()
@@ -180,7 +182,7 @@ def test_ctrl_c_then_resume(collected, tmp_path, monkeypatch, capsys):
     assert "pass --resume to continue it" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         run(out, "--resume", "--noise-sigma", "0.2")
-    assert "used other settings (noise.sigma: was 0.3, now 0.2)" in capsys.readouterr().err
+    assert "used other settings (noise.sigma: was 0.15, now 0.2)" in capsys.readouterr().err
     assert run(out, "--resume", workers=1) == 0  # the number of workers may change
     assert table(out) == table(collected)
     with pytest.raises(SystemExit):

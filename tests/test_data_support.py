@@ -8,19 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 from lerobot.datasets import LeRobotDataset
 
-from caril_policy.data.metadata import (
-    ACTION_KEY,
-    EXECUTED_ACTION_KEY,
-    EXPERT_STEERING_KEY,
-    LANE_KEY,
-    POSE_KEY,
-    PROGRESS_KEY,
-    build_task,
-    image_key,
-    label_summary,
-    raw_features,
-    write_caril_metadata,
-)
+from caril_policy.data.metadata import build_task, label_summary, raw_features, raw_frame, write_caril_metadata
 
 SCALE = 2.0
 RANGE_RAD = 0.5
@@ -68,16 +56,17 @@ def write_raw_dataset(
             labels.append(action)
             for t in range(frames):
                 dataset.add_frame(
-                    {
-                        image_key("front"): frame_image(episode, t, size),
-                        ACTION_KEY: action[t : t + 1],
-                        EXECUTED_ACTION_KEY: np.clip(action[t : t + 1] + 0.1, -1, 1).astype(np.float32),
-                        POSE_KEY: np.array([t, 2.0 * t, 0.1], dtype=np.float32),
-                        LANE_KEY: np.array([0.3 + 0.01 * t, -0.05], dtype=np.float32),
-                        PROGRESS_KEY: np.array([0.8 * t, t / frames], dtype=np.float32),
-                        EXPERT_STEERING_KEY: action[t : t + 1] * RANGE_RAD,
-                        "task": build_task(town, route),
-                    }
+                    raw_frame(
+                        "front",
+                        frame_image(episode, t, size),
+                        build_task(town, route),
+                        action=action[t : t + 1],
+                        executed_action=np.clip(action[t : t + 1] + 0.1, -1, 1).astype(np.float32),
+                        pose=[t, 2.0 * t, 0.1],
+                        lane=[0.3 + 0.01 * t, -0.05],
+                        progress=[0.8 * t, t / frames],
+                        expert_steering=action[t : t + 1] * RANGE_RAD,
+                    )
                 )
             dataset.save_episode()
             episode += 1

@@ -4,15 +4,17 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
 
-from caril_policy import CarilConfig, CarilPolicy, make_caril_pre_post_processors
-from caril_policy.evaluation.experiment import MODES, paired_outcomes, summarize, trial_metrics
+from caril_policy.evaluation.experiment import DRIVING_METRICS, MODES, paired_outcomes, summarize, trial_metrics
 from caril_policy.evaluation.rollout import run_trials
-from caril_policy.evaluation.route_metrics import resample_by_arc_length, route_similarity, trim_at_goal
+from caril_policy.evaluation.route_metrics import (
+    SHAPE_METRICS,
+    resample_by_arc_length,
+    route_similarity,
+    trim_at_goal,
+)
 from caril_policy.sim import CarilDrivingEnv
-
-IMAGE = "observation.images.front"
+from tests.synthetic import pilotnet_policy
 
 
 def quarter_circle(radius: float = 30.0, n: int = 400) -> np.ndarray:
@@ -54,20 +56,8 @@ def test_summaries_and_paired_outcomes():
             "mode": [MODES[False]] * 2 + [MODES[True]] * 2,
             "departure": [1.0, 0.0, 0.0, 1.0],
             "completed": [False, True, True, False],
-            **{m: [4.0, 2.0, 1.0, 3.0] for m in ("frechet", "dtw", "area", "curve_length")},
-            **{
-                m: [0.5] * 4
-                for m in (
-                    "mean_abs_lateral",
-                    "max_abs_lateral",
-                    "completion",
-                    "steering_change",
-                    "case1_share",
-                    "case2_share",
-                    "case3_share",
-                    "case4_share",
-                )
-            },
+            **{m: [4.0, 2.0, 1.0, 3.0] for m in SHAPE_METRICS},
+            **{m: [0.5] * 4 for m in DRIVING_METRICS if m != "departure"},
         }
     )
     assert paired_outcomes(runs) == {"rescued": 1, "lost": 1, "both_departed": 0, "neither_departed": 0}
@@ -80,19 +70,10 @@ def test_summaries_and_paired_outcomes():
 def steering_policy():
     """A 64x64 pilotnet policy whose classifier is sure of the rightmost bin (case 2 while near zero)."""
     torch.manual_seed(0)
-    config = CarilConfig(
-        backbone="pilotnet",
-        pretrained_backbone_weights=None,
-        device="cpu",
-        steering_scale=1.0,
-        input_features={IMAGE: PolicyFeature(FeatureType.VISUAL, (3, 64, 64))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))},
-    )
-    policy = CarilPolicy(config)
+    policy, preprocessor, postprocessor = pilotnet_policy()
     with torch.no_grad():
         policy.model.classification_head[-1].bias[10] = 30.0
-    stats = {IMAGE: {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
-    return policy, *make_caril_pre_post_processors(config, stats)
+    return policy, preprocessor, postprocessor
 
 
 def make_env(**overrides):

@@ -6,12 +6,10 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 
-from caril_policy import CarilConfig, CarilPolicy, make_caril_pre_post_processors
+from tests.synthetic import pilotnet_policy
 
 BIN = Path(sys.executable).parent
 IMAGE = "observation.images.front"
@@ -27,18 +25,8 @@ def run(command: str, *args: str) -> subprocess.CompletedProcess:
 def checkpoint(tmp_path_factory) -> Path:
     """An untrained 64x64 pilotnet policy saved with its processors, as lerobot-train would."""
     path = tmp_path_factory.mktemp("policy")
-    config = CarilConfig(
-        backbone="pilotnet",
-        pretrained_backbone_weights=None,
-        device="cpu",
-        steering_scale=1.0,
-        input_features={IMAGE: PolicyFeature(FeatureType.VISUAL, (3, 64, 64))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))},
-    )
-    CarilPolicy(config).save_pretrained(path)
-    stats = {IMAGE: {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
-    for pipeline in make_caril_pre_post_processors(config, stats):
-        pipeline.save_pretrained(path)
+    for part in pilotnet_policy(IMAGE):
+        part.save_pretrained(path)
     return path
 
 

@@ -15,8 +15,8 @@ import shutil
 import sys
 from pathlib import Path
 
+from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
 from caril_policy.data.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_dataset_card
-from caril_policy.data.cli import HelpFormatter
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
 from caril_policy.data.metadata import read_caril_metadata
 
@@ -37,10 +37,6 @@ LICENSES = (
 )
 
 
-class UsageError(ValueError):
-    """Bad input, reported before anything is uploaded or downloaded."""
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="caril-hub",
@@ -58,13 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     push.add_argument("--root", required=True, type=Path, help="local dataset root")
     push.add_argument("--repo-id", required=True, help="Hub dataset repo, user/name")
     push.add_argument("--private", action="store_true", help="create the repo as private")
-    push.add_argument(
-        "--license",
-        default=DEFAULT_LICENSE,
-        choices=LICENSES,
-        metavar="LICENSE",
-        help="card license: " + ", ".join(LICENSES),
-    )
+    add_license_argument(push)
     push.add_argument("--branch", default=None, help="push to this branch (created if needed)")
     push.add_argument("--tags", default="", help="extra comma-separated card tags")
 
@@ -87,15 +77,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     card.add_argument("--root", required=True, type=Path, help="local dataset root")
     card.add_argument("--repo-id", default=None, help="repo id shown in the card (default: local/<root name>)")
-    card.add_argument(
+    add_license_argument(card)
+    card.add_argument("--output", type=Path, default=None, help="write the card here (default: print it)")
+    return parser
+
+
+def add_license_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
         "--license",
         default=DEFAULT_LICENSE,
         choices=LICENSES,
         metavar="LICENSE",
         help="card license: " + ", ".join(LICENSES),
     )
-    card.add_argument("--output", type=Path, default=None, help="write the card here (default: print it)")
-    return parser
 
 
 def check_repo_id(repo_id: str) -> None:
@@ -178,20 +172,21 @@ def pull(args: argparse.Namespace, state: str) -> None:
     )
 
 
+def validate(args: argparse.Namespace) -> str | None:
+    """The checks of ``args.command``; for ``pull``, the state :func:`validate_pull` found."""
+    if args.command == "push":
+        validate_push(args)
+    elif args.command == "pull":
+        return validate_pull(args)
+    else:
+        check_dataset_root(args.root)
+        if args.repo_id:
+            check_repo_id(args.repo_id)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        if args.command == "push":
-            validate_push(args)
-        elif args.command == "pull":
-            state = validate_pull(args)
-        else:
-            check_dataset_root(args.root)
-            if args.repo_id:
-                check_repo_id(args.repo_id)
-    except UsageError as error:
-        parser.error(str(error))
+    args, state = parse_and_validate(build_parser(), argv, validate)
 
     from huggingface_hub.errors import (
         HfHubHTTPError,

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from caril_policy.steering import bin_edges, saturated_share, steering_labels
 
@@ -123,6 +124,34 @@ def raw_features(image_size: tuple[int, int], camera: str) -> dict[str, dict]:
         LANE_KEY: {"dtype": "float32", "shape": (2,), "names": ["lateral_offset", "heading_error"]},
         PROGRESS_KEY: {"dtype": "float32", "shape": (2,), "names": ["progress", "progress_fraction"]},
         EXPERT_STEERING_KEY: {"dtype": "float32", "shape": (1,), "names": ["expert_steering_rad"]},
+    }
+
+
+def raw_frame(
+    camera: str,
+    image: np.ndarray,
+    task: str,
+    *,
+    action: ArrayLike,
+    executed_action: ArrayLike,
+    pose: ArrayLike,
+    lane: ArrayLike,
+    progress: ArrayLike,
+    expert_steering: ArrayLike,
+) -> dict[str, Any]:
+    """One frame of the :func:`raw_features` schema for ``LeRobotDataset.add_frame``: float32 vectors."""
+    values = {
+        ACTION_KEY: action,
+        EXECUTED_ACTION_KEY: executed_action,
+        POSE_KEY: pose,
+        LANE_KEY: lane,
+        PROGRESS_KEY: progress,
+        EXPERT_STEERING_KEY: expert_steering,
+    }
+    return {
+        image_key(camera): image,
+        **{key: np.asarray(value, dtype=np.float32).reshape(-1) for key, value in values.items()},
+        "task": task,
     }
 
 

@@ -36,7 +36,7 @@ preprocessing record, and ``<output>/summary.json`` (also printed).
 from __future__ import annotations
 
 import argparse
-import math
+import json
 import shutil
 import sys
 import time
@@ -46,7 +46,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from caril_policy.data.cli import HelpFormatter
+from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
+from caril_policy.data.frame_selection import balance, split_episodes
 from caril_policy.data.lerobot_io import (
     dataset_problem,
     hf_datasets_cache,
@@ -56,31 +57,20 @@ from caril_policy.data.lerobot_io import (
 )
 from caril_policy.data.metadata import (
     ACTION_KEY,
-    CARIL_META_FORMAT,
-    COLUMN_DOCS,
     DEFAULT_NUM_BINS,
-    MIRRORED_COMPONENTS,
-    SOURCE_EPISODE_KEY,
-    SOURCE_FLIPPED_KEY,
-    SOURCE_FRAME_KEY,
     camera_keys,
-    class_histogram,
-    label_summary,
     parse_task,
     provenance_features,
     read_caril_metadata,
     to_jsonable,
     write_caril_metadata,
 )
+from caril_policy.data.prepare_summary import build_summary, print_summary, split_caril
+from caril_policy.data.split_writer import SPLITS, flips, write_split
 from caril_policy.steering import bin_edges, steering_labels
 
 DEFAULT_TRAIN_TOWNS = ("town_a",)
 DEFAULT_SPLIT_TOWNS = ("town_b",)
-SPLITS = ("train", "test")
-
-
-class UsageError(ValueError):
-    """Bad input, reported before any work starts."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -254,150 +244,8 @@ def _is_prepare_output(path: Path) -> bool:
     return (path / "summary.json").is_file() or all((path / split / "meta" / "info.json").is_file() for split in SPLITS)
 
 
-# ----------------------------------------------------------------------------------------------
-# selection
-
-
-def balance(
-    labels: np.ndarray, groups: np.ndarray, cap: int | None, num_bins: int, rng: np.random.Generator
-) -> tuple[np.ndarray, dict[str, int]]:
-    """Boolean mask keeping at most ``cap`` frames per (group, class); a seeded random choice.
-
-    ``cap=None`` applies the default rule per group: ``ceil(frames in the group / num_bins)``.
-    Returns the mask and the cap used for each group.
-    """
-    keep = np.zeros(len(labels), dtype=bool)
-    caps = {}
-    for group in sorted(set(groups.tolist())):
-        in_group = groups == group
-        group_cap = cap if cap is not None else math.ceil(int(in_group.sum()) / num_bins)
-        caps[str(group)] = int(group_cap)
-        for cls in range(num_bins):
-            members = np.flatnonzero(in_group & (labels == cls))
-            if len(members) > group_cap:
-                members = np.sort(rng.choice(members, size=group_cap, replace=False))
-            keep[members] = True
-    return keep, caps
-
-
-def split_episodes(
-    episode_towns: dict[int, str],
-    train_towns: list[str],
-    split_towns: list[str],
-    test_fraction: float,
-    rng: np.random.Generator,
-) -> dict[str, list[int]]:
-    """Episode indices of each split; whole episodes only."""
-    splits: dict[str, list[int]] = {"train": [], "test": []}
-    for town in train_towns:
-        splits["train"] += [e for e, t in episode_towns.items() if t == town]
-    for town in split_towns:
-        episodes = sorted(e for e, t in episode_towns.items() if t == town)
-        n_test = min(max(1, round(test_fraction * len(episodes))), len(episodes) - 1)
-        order = rng.permutation(len(episodes))
-        test = {episodes[i] for i in order[:n_test]}
-        splits["test"] += sorted(test)
-        splits["train"] += [e for e in episodes if e not in test]
-    return {name: sorted(eps) for name, eps in splits.items()}
-
-
-# ----------------------------------------------------------------------------------------------
-# writing
-
-
-def _mirror_value(key: str, value: np.ndarray) -> np.ndarray:
-    components = MIRRORED_COMPONENTS.get(key)
-    if components is None:
-        return value
-    value = value.copy()
-    value[list(components)] = -value[list(components)]
-    return value
-
-
-def _feature_value(spec: dict, value: Any) -> np.ndarray:
-    array = np.asarray(value, dtype=np.dtype(spec["dtype"]))
-    return array.reshape(tuple(spec["shape"]))
-
-
-def write_split(
-    plan: dict[str, Any],
-    split: str,
-    episodes: list[int],
-    keep: np.ndarray,
-    columns: dict[str, np.ndarray],
-    root: Path,
-    flip: bool,
-) -> dict[str, Any]:
-    """Write one split as a LeRobotDataset at ``root``; returns what it wrote."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.constants import DEFAULT_FEATURES
-    from tqdm import tqdm
-
-    source_meta = plan["meta"]
-    value_features = {
-        key: {**ft, "shape": tuple(ft["shape"])}
-        for key, ft in source_meta.features.items()
-        if key not in DEFAULT_FEATURES
-    }
-    features = {**value_features, **provenance_features()}
-    repo_id = f"{plan['base_repo_id']}_{split}"
-    dataset = LeRobotDataset.create(
-        repo_id,
-        fps=source_meta.fps,
-        features=features,
-        root=root,
-        robot_type=source_meta.robot_type,
-        use_videos=False,
-        image_writer_threads=plan["image_writer_threads"],
-    )
-    source = LeRobotDataset(plan["repo_id"], root=plan["input"])
-    rows = source.hf_dataset.with_format(None)
-    row_of_index = {int(v): i for i, v in enumerate(rows.data.column("index").to_numpy())}
-    cameras = set(plan["camera_keys"])
-    value_keys = [key for key in value_features if key not in cameras]
-
-    written_episodes: list[dict[str, Any]] = []
-    actions: list[np.ndarray] = []
-    frames_total = 0
-    progress = tqdm(episodes, desc=f"writing {split}", unit="episode", dynamic_ncols=True)
-    for source_episode in progress:
-        selected = np.flatnonzero((columns["episode_index"] == source_episode) & keep)
-        if len(selected) == 0:
-            written_episodes.append({"source_episode": source_episode, "frames": 0, "flipped": False})
-            continue
-        batch = rows[[row_of_index[int(columns["index"][i])] for i in selected]]
-        task = plan["episode_tasks"][source_episode]
-        for mirrored in (False, True) if flip else (False,):
-            for j, i in enumerate(selected):
-                frame: dict[str, Any] = {"task": task}
-                for key in cameras:
-                    image = np.asarray(batch[key][j].convert("RGB"))
-                    frame[key] = np.ascontiguousarray(image[:, ::-1]) if mirrored else image
-                for key in value_keys:
-                    value = _feature_value(features[key], batch[key][j])
-                    frame[key] = _mirror_value(key, value) if mirrored else value
-                frame[SOURCE_EPISODE_KEY] = np.array([source_episode], dtype=np.int64)
-                frame[SOURCE_FRAME_KEY] = np.array([int(columns["frame_index"][i])], dtype=np.int64)
-                frame[SOURCE_FLIPPED_KEY] = np.array([mirrored], dtype=bool)
-                actions.append(frame[ACTION_KEY])
-                dataset.add_frame(frame)
-            dataset.save_episode()
-            frames_total += len(selected)
-            written_episodes.append({"source_episode": source_episode, "frames": len(selected), "flipped": mirrored})
-        progress.set_postfix(frames=frames_total)
-    progress.close()
-    dataset.finalize()
-    action = np.concatenate(actions) if actions else np.zeros(0, dtype=np.float32)
-    return {
-        "repo_id": repo_id,
-        "frames": frames_total,
-        "episodes": sum(1 for e in written_episodes if e["frames"] > 0),
-        "episode_map": written_episodes,
-        "action": action,
-    }
-
-
 def run(plan: dict[str, Any]) -> dict[str, Any]:
+    """Balance, split, write both splits and ``summary.json`` in a staging directory, then move it to the output."""
     started = time.perf_counter()
     scale = float(plan["source_caril"]["steering_scale"])
     num_bins = plan["num_bins"]
@@ -407,8 +255,8 @@ def run(plan: dict[str, Any]) -> dict[str, Any]:
     labels = steering_labels(torch.from_numpy(action), scale, edges).numpy()
     towns = np.array([plan["episode_towns"][int(e)] for e in columns["episode_index"]])
 
-    used_towns = plan["train_towns"] + plan["split_towns"]
-    candidate = np.isin(towns, used_towns)
+    in_used_towns = np.isin(towns, plan["train_towns"] + plan["split_towns"])
+    candidate = in_used_towns.copy()
     saturated = np.abs(action) * scale > 1.0
     dropped_saturated = int((candidate & saturated).sum()) if plan["drop_saturated"] else 0
     if plan["drop_saturated"]:
@@ -430,13 +278,11 @@ def run(plan: dict[str, Any]) -> dict[str, Any]:
     try:
         with lerobot_speedups(), hf_datasets_cache(staging / "hf_cache"):
             for split in SPLITS:
-                flip = plan["flip"] == "all" or (plan["flip"] == "train" and split == "train")
+                flip = flips(plan["flip"], split)
                 results[split] = write_split(plan, split, splits[split], keep, columns, staging / split, flip)
-        summary = _summary(plan, columns, labels, keep, candidate, splits, results, caps, dropped_saturated)
+        summary = build_summary(plan, columns, labels, in_used_towns, keep, splits, results, caps, dropped_saturated)
         for split in SPLITS:
-            write_caril_metadata(staging / split, _split_caril(plan, split, summary, results[split]))
-        import json
-
+            write_caril_metadata(staging / split, split_caril(plan, split, summary, results[split]))
         (staging / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2) + "\n")
         if output.exists():
             remove_prepare_output(output)
@@ -455,130 +301,8 @@ def remove_prepare_output(path: Path) -> None:
     path.rmdir()
 
 
-def _summary(plan, columns, labels, keep, candidate, splits, results, caps, dropped_saturated) -> dict:
-    num_bins = plan["num_bins"]
-    scale = float(plan["source_caril"]["steering_scale"])
-    action = columns[ACTION_KEY].astype(np.float32).reshape(-1)
-    per_split = {}
-    for split in SPLITS:
-        in_split = np.isin(columns["episode_index"], splits[split])
-        before = in_split & np.isin(
-            np.array([plan["episode_towns"][int(e)] for e in columns["episode_index"]]),
-            plan["train_towns"] + plan["split_towns"],
-        )
-        per_split[split] = {
-            "repo_id": results[split]["repo_id"],
-            "source_episodes": splits[split],
-            "towns": sorted({plan["episode_towns"][e] for e in splits[split]}),
-            "routes": sorted({plan["episode_routes"][e] for e in splits[split]}),
-            "frames_before": int(before.sum()),
-            "frames_balanced": int((in_split & keep).sum()),
-            "frames": results[split]["frames"],
-            "episodes": results[split]["episodes"],
-            "histogram_before": np.bincount(labels[before], minlength=num_bins).tolist(),
-            "histogram_balanced": np.bincount(labels[in_split & keep], minlength=num_bins).tolist(),
-            "histogram_after": class_histogram(results[split]["action"], scale, num_bins),
-            "flipped": plan["flip"] == "all" or (plan["flip"] == "train" and split == "train"),
-            "empty_source_episodes": [e["source_episode"] for e in results[split]["episode_map"] if e["frames"] == 0],
-        }
-    return {
-        "format": CARIL_META_FORMAT,
-        "input": str(plan["input"]),
-        "input_repo_id": plan["repo_id"],
-        "output": str(plan["output"]),
-        "steering_scale": scale,
-        "num_bins": num_bins,
-        "source_frames": len(action),
-        "source_episodes": len(plan["episode_towns"]),
-        "train_towns": plan["train_towns"],
-        "split_towns": plan["split_towns"],
-        "excluded_towns": plan["excluded_towns"],
-        "test_fraction": plan["test_fraction"],
-        "max_per_bin": plan["max_per_bin"],
-        "max_per_bin_rule": (
-            "given by --max-per-bin"
-            if plan["max_per_bin"] is not None
-            else "default: ceil(frames of the town / num_bins), per town"
-        ),
-        "caps_per_town": caps,
-        "drop_saturated": plan["drop_saturated"],
-        "dropped_saturated_frames": dropped_saturated,
-        "flip": plan["flip"],
-        "mirrored_columns": {k: list(v) for k, v in MIRRORED_COMPONENTS.items()},
-        "seed": plan["seed"],
-        "splits": per_split,
-    }
-
-
-def _split_caril(plan: dict, split: str, summary: dict, result: dict) -> dict:
-    source = plan["source_caril"]
-    scale = float(source["steering_scale"])
-    record = dict(summary)
-    record.pop("splits")
-    stats = label_summary(result["action"], scale, plan["num_bins"])
-    info = summary["splits"][split]
-    return {
-        "format": CARIL_META_FORMAT,
-        "kind": "prepared",
-        "split": split,
-        "steering_scale": scale,
-        "steering_range_rad": float(source["steering_range_rad"]),
-        "steering_range_deg": float(source.get("steering_range_deg", math.degrees(source["steering_range_rad"]))),
-        "num_bins": plan["num_bins"],
-        "frames": result["frames"],
-        "episodes": result["episodes"],
-        "towns": info["towns"],
-        "routes": info["routes"],
-        "class_histogram": stats["class_histogram"],
-        "class_histogram_before": info["histogram_before"],
-        "bin_edges": stats["bin_edges"],
-        "saturated_share": stats["saturated_share"],
-        "label_quantiles": stats["label_quantiles"],
-        "camera": source.get("camera"),
-        "image_size": source.get("image_size"),
-        "fps": plan["meta"].fps,
-        "columns": {k: v for k, v in COLUMN_DOCS.items() if k in plan["meta"].features or k.startswith("source.")},
-        "source": {
-            "root": str(plan["input"]),
-            "repo_id": plan["repo_id"],
-            "frames": summary["source_frames"],
-            "episodes": summary["source_episodes"],
-            "collection": source.get("collection"),
-        },
-        "preprocessing": {**record, "split": split, **{k: v for k, v in info.items() if k != "repo_id"}},
-        "episode_map": result["episode_map"],
-    }
-
-
-def print_summary(summary: dict) -> None:
-    num_bins = summary["num_bins"]
-    print(
-        f"source: {summary['source_frames']} frames, {summary['source_episodes']} episodes; "
-        f"scale {summary['steering_scale']}; train towns {summary['train_towns']}, "
-        f"split towns {summary['split_towns']} (test fraction {summary['test_fraction']})"
-        + (f"; excluded {summary['excluded_towns']}" if summary["excluded_towns"] else "")
-    )
-    print(f"cap per class: {summary['caps_per_town']} ({summary['max_per_bin_rule']})")
-    header = "class".ljust(22) + "".join(f"{c:>7d}" for c in range(num_bins)) + "    total"
-    for split, info in summary["splits"].items():
-        print(f"\n{split}: {info['episodes']} episodes, {info['frames']} frames -> {info['repo_id']}")
-        print(header)
-        for name, key in (
-            ("before", "histogram_before"),
-            ("balanced", "histogram_balanced"),
-            ("after", "histogram_after"),
-        ):
-            counts = info[key]
-            print(f"  {name:<20}" + "".join(f"{c:>7d}" for c in counts) + f"{sum(counts):>9d}")
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        plan = validate(args)
-    except UsageError as error:
-        parser.error(str(error))
+    _, plan = parse_and_validate(build_parser(), argv, validate)
     summary = run(plan)
     print_summary(summary)
     output = plan["output"]

@@ -16,6 +16,7 @@ from pathlib import Path
 import pandas as pd
 from lerobot.datasets import LeRobotDataset
 
+from caril_policy.cli_support import UsageError, parse_and_validate
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.data.metadata import caril_metadata_path, read_caril_metadata
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
@@ -37,10 +38,6 @@ TEST_ROUTES = ("straight", "one_turn", "two_turn")
 IMAGE_PREFIX = "observation.images."
 # Env settings taken from the training data's collection record when it has them.
 RECORDED_WORLD = {"speed": "speed", "policy_frequency": "fps", "lane_margin": "lane_margin"}
-
-
-class UsageError(ValueError):
-    """Bad command-line input, reported before any work starts."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -247,12 +244,7 @@ def write_figures(trials: dict, final: dict, name: str, tau: float, directory: P
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        plan = validate(args)
-    except UsageError as error:
-        parser.error(str(error))
+    args, plan = parse_and_validate(build_parser(), argv, validate)
     results = run(args, plan)
     print(f"report: {args.output / 'report.md'}\nresults: {args.output / 'results.json'} ({results['seconds']} s)")
     return 0
