@@ -4,6 +4,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= outputs/demo
+DEMO_EPISODES ?= 8
+DEMO_STEPS ?= 3000
 
 # The first interpreter >= 3.12 among python3.13, python3.12, python3 and pyenv's installed versions.
 PYTHON ?= $(shell for c in python3.13 python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.1[2-9]*/bin/python 2>/dev/null); do \
@@ -31,12 +33,13 @@ system-deps:
 	else echo "note: install FFmpeg's shared libraries (Debian: apt-get install ffmpeg) for torchcodec"; fi
 
 # The whole experiment on local defaults: record, prepare, train (LeRobot's trainer), evaluate, report.
+# A longer run: make demo DEMO_DIR=outputs/long DEMO_EPISODES=30 DEMO_STEPS=12000
 demo: $(STAMP)
-	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --episodes 8 --workers 2 --overwrite
+	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --episodes $(DEMO_EPISODES) --workers 2 --overwrite
 	$(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --overwrite
 	rm -rf $(DEMO_DIR)/train
 	$(BIN)/lerobot-train --config_path=configs/train_quickstart.json \
-		--dataset.root=$(DEMO_DIR)/prepared/train --output_dir=$(DEMO_DIR)/train
+		--dataset.root=$(DEMO_DIR)/prepared/train --output_dir=$(DEMO_DIR)/train --steps=$(DEMO_STEPS)
 	$(BIN)/caril-eval --train-dir $(DEMO_DIR)/train --output $(DEMO_DIR)/eval --overwrite
 	@echo "report:  $(DEMO_DIR)/eval/report.md"
 	@echo "results: $(DEMO_DIR)/eval/results.json"

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from caril_policy.json_values import to_jsonable
 from caril_policy.steering import bin_edges, saturated_share, steering_labels
 
 CARIL_META_FILE = "meta/caril.json"
@@ -210,27 +211,6 @@ def write_caril_metadata(root: str | Path, meta: dict[str, Any]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
-
-
-def to_jsonable(value: Any) -> Any:
-    """Numpy / torch / Path values -> plain JSON types (recursively)."""
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, torch.Tensor):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 # ----------------------------------------------------------------------------------------------

@@ -62,11 +62,11 @@ from caril_policy.data.metadata import (
     parse_task,
     provenance_features,
     read_caril_metadata,
-    to_jsonable,
     write_caril_metadata,
 )
 from caril_policy.data.prepare_summary import build_summary, print_summary, split_caril
 from caril_policy.data.split_writer import SPLITS, flips, write_split
+from caril_policy.json_values import to_jsonable
 from caril_policy.steering import bin_edges, steering_labels
 
 DEFAULT_TRAIN_TOWNS = ("town_a",)

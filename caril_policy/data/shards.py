@@ -36,7 +36,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from caril_policy.data.metadata import to_jsonable
+from caril_policy.json_values import to_jsonable
 
 PLAN_FILE = "plan.json"
 SHARD_INFO_FILE = "caril_shard.json"

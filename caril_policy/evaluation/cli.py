@@ -24,7 +24,6 @@ from caril_policy.evaluation.experiment import (
     MODES,
     Protocol,
     condition_results,
-    jsonable,
     load_checkpoint,
     run_checkpoint,
 )
@@ -32,6 +31,7 @@ from caril_policy.evaluation.offline_metrics import offline_metrics, predict_dat
 from caril_policy.evaluation.plots import plot_confidence, plot_confusion_matrix, plot_trajectories, write_camera_gif
 from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
+from caril_policy.json_values import to_jsonable
 from caril_policy.sim.roads import TOWNS, check_town_and_route
 
 TEST_ROUTES = ("straight", "one_turn", "two_turn")
@@ -208,7 +208,7 @@ def run(args, plan: dict) -> dict:
     }
     tau = loaded[0].config.correction_tau
     figures = write_figures(trials, final, final_name, tau, output / "figures")
-    (output / "results.json").write_text(json.dumps(jsonable(results), indent=2) + "\n")
+    (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2) + "\n")
     write_report(results, figures, output / "report.md")
     return results
 

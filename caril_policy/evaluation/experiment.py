@@ -1,7 +1,6 @@
 """The paper's closed-loop protocol: for each checkpoint, condition and route, seeded trials with the
 correction on and off (the same seeds for both), per-trial logs and metrics, and their summaries."""
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -155,14 +154,3 @@ def condition_results(runs: pd.DataFrame) -> dict:
         "overall": {mode: summarize(runs[runs["mode"] == mode]) for mode in MODES.values()},
         "paired": paired_outcomes(runs),
     }
-
-
-def jsonable(value):
-    """NaN and infinities become None so results.json stays valid JSON."""
-    if isinstance(value, dict):
-        return {key: jsonable(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [jsonable(item) for item in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value

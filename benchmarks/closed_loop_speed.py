@@ -1,0 +1,88 @@
+"""Closed-loop speed: env steps per second with the policy driving, against the env alone (the limit),
+and the route metrics' time per trial against the time the trial took to drive.
+
+For each (backbone, image size) it drives town_b's straight route: the env alone with a constant
+action, then caril-eval's rollout (LeRobot preprocessing, select_action with the correction, the
+per-step log) with one env and with a batch of 10 seeded envs, then computes one trial's metrics.
+Run: .venv/bin/python benchmarks/closed_loop_speed.py
+"""
+
+import platform
+import time
+
+import numpy as np
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+from caril_policy import CarilConfig, CarilPolicy, make_caril_pre_post_processors
+from caril_policy.evaluation.experiment import trial_metrics
+from caril_policy.evaluation.rollout import run_trials
+from caril_policy.sim import CarilDrivingEnv
+
+IMAGE = "observation.images.front"
+CASES = (("pilotnet", 64), ("resnet18", 64), ("resnet18", 160))
+N_POINTS = 200
+
+
+def steering_policy(backbone: str, size: int):
+    """An untrained policy with its processors."""
+    config = CarilConfig(
+        backbone=backbone,
+        pretrained_backbone_weights=None,
+        device="cpu",
+        steering_scale=1.25,
+        input_features={IMAGE: PolicyFeature(FeatureType.VISUAL, (3, size, size))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))},
+    )
+    policy = CarilPolicy(config).eval()
+    stats = {IMAGE: {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
+    return policy, *make_caril_pre_post_processors(config, stats)
+
+
+def env_alone(make_env, steps: int) -> float:
+    env, done, count, start = make_env(), True, 0, time.perf_counter()
+    while count < steps:
+        if done:
+            env.reset(seed=count)
+        _, _, terminated, truncated, _ = env.step(np.zeros(1, dtype=np.float32))
+        done, count = terminated or truncated, count + 1
+    return count / (time.perf_counter() - start)
+
+
+def closed_loop(policy, pre, post, make_env, seeds) -> tuple[float, list, float]:
+    start = time.perf_counter()
+    trials = run_trials(policy, pre, post, make_env, seeds, correction=True)
+    seconds = time.perf_counter() - start
+    return sum(len(t.steps) for t in trials) / seconds, trials, seconds / len(seeds)
+
+
+def main() -> None:
+    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads")
+    print(f"{'backbone':9} {'size':>4} {'env alone':>10} {'B=1 steps/s':>12} {'ratio':>6} {'B=10 steps/s':>13}"
+          f" {'ratio':>6} {'metrics s/trial':>16} {'of drive time':>14}")  # fmt: skip
+    for backbone, size in CASES:
+        policy, pre, post = steering_policy(backbone, size)
+        with torch.no_grad():  # steer exactly 0 and be sure of it: whole episodes on the straight route
+            policy.model.regression_head[-1].weight.zero_()
+            policy.model.regression_head[-1].bias.zero_()
+            policy.model.classification_head[-1].bias[5] = 30.0
+
+        def make_env(size=size):
+            return CarilDrivingEnv(town="town_b", route="straight", image_size=(size, size), initial_offset=0.0)
+
+        alone = env_alone(make_env, 600)
+        single, (trial,), single_trial_seconds = closed_loop(policy, pre, post, make_env, [0])
+        batched, _, _ = closed_loop(policy, pre, post, make_env, list(range(10)))
+        env = make_env()
+        start = time.perf_counter()
+        trial_metrics(trial, env.reference_path(), env.route_length, N_POINTS)
+        metrics = time.perf_counter() - start
+        print(
+            f"{backbone:9} {size:4d} {alone:10.0f} {single:12.0f} {single / alone:6.2f} {batched:13.0f}"
+            f" {batched / alone:6.2f} {metrics:16.3f} {metrics / single_trial_seconds:14.2f}"
+        )
+    print(f"limit: the env alone (ratio 1.0); metrics at {N_POINTS} points against the trial's own drive time")
+
+
+if __name__ == "__main__":
+    main()
