@@ -208,7 +208,7 @@ def run(args, plan: dict) -> dict:
     }
     tau = loaded[0].config.correction_tau
     figures = write_figures(trials, final, final_name, tau, output / "figures")
-    (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2) + "\n")
+    (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
     write_report(results, figures, output / "report.md")
     return results
 
