@@ -42,10 +42,12 @@ def test_route_similarity_is_zero_for_the_reference_and_measures_a_parallel_offs
     assert shifted["area"] == pytest.approx(np.hypot(100, 50), rel=1e-3)  # length x 1 m
 
 
-def test_trim_at_goal_cuts_at_the_first_step_that_reaches_it():
-    trajectory = np.arange(10.0).repeat(2).reshape(5, 4)[:, :2]
-    assert len(trim_at_goal(trajectory, np.array([0, 5, 10, 15, 20]), 10.0)) == 3
-    assert len(trim_at_goal(trajectory, np.array([0, 1, 2, 3, 4]), 10.0)) == 5
+def test_trim_at_goal_interpolates_the_crossing():
+    trajectory = np.stack([np.arange(5.0) * 5, np.zeros(5)], axis=1)  # x = progress
+    trimmed = trim_at_goal(trajectory, trajectory[:, 0], 12.0)
+    assert np.allclose(trimmed, [[0, 0], [5, 0], [10, 0], [12, 0]])
+    assert len(trim_at_goal(trajectory, trajectory[:, 0], 30.0)) == 5  # never reached: all of it
+    assert np.allclose(trim_at_goal(trajectory, trajectory[:, 0], 10.0)[-1], [10, 0])
 
 
 def test_summaries_and_paired_outcomes():

@@ -101,10 +101,12 @@ def run_checkpoint(name: str, loaded: tuple, protocol: Protocol, logs_dir: Path)
             log.parent.mkdir(parents=True, exist_ok=True)
             trial.steps.to_csv(log, index=False)
             metrics = trial_metrics(trial, reference, length, protocol.n_points)
+            final = {"final_x": trial.final_position[0], "final_y": trial.final_position[1]}
             rows.append(
                 {"checkpoint": name, "condition": condition.name, "route": route, "mode": mode, "seed": trial.seed}
                 | metrics
-                | {"log": str(log)}
+                | final
+                | {"final_progress": trial.final_progress, "log": str(log)}
             )
         trials[(condition.name, route, mode)] = (batch, reference)
     return rows, trials

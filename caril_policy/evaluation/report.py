@@ -108,9 +108,9 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         + "; ".join(f"**{n}**: {d}" for n, d in setup["conditions"].items())
         + ".",
         "",
-        f"Route similarity compares the trajectory (trimmed at the goal) with the lane centre line from the spawn "
-        f"point to the goal, both resampled by arc length to {setup['n_points']} points, so DTW is a sum over "
-        f"{setup['n_points']} matched points. Std is the population std over trials. Runs that leave the lane "
+        "Route similarity compares the trajectory (cut where it crosses the goal) with the lane centre line from "
+        f"the spawn point to the goal, both resampled by arc length to {setup['n_points']} points, so DTW is a sum "
+        f"over {setup['n_points']} matched points. Std is the population std over trials. Runs that leave the lane "
         "end early and are compared, partial, with the whole reference; the *completed* columns keep only runs "
         "that reached the goal on the lane. A random spawn offset makes the start dominate Fréchet for "
         "good drivers (it is at least the offset).",

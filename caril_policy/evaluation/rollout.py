@@ -14,7 +14,8 @@ from lerobot.envs.utils import preprocess_observation
 from caril_policy.modeling_caril import CarilPolicy
 from caril_policy.steering import to_action_units
 
-# Per-step columns of a trial log; the state columns describe the car when the action was chosen.
+# Per-step columns of a trial log; the state columns describe the car when the action was chosen (the
+# state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress).
 STEP_COLUMNS = (
     "step",
     "x",

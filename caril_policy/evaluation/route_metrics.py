@@ -29,9 +29,20 @@ def resample_by_arc_length(curve: np.ndarray, n_points: int) -> np.ndarray:
 
 
 def trim_at_goal(trajectory: np.ndarray, progress: np.ndarray, route_length: float) -> np.ndarray:
-    """The trajectory up to the first step whose route progress reaches the goal (all of it if none does)."""
-    reached = np.flatnonzero(np.asarray(progress) >= route_length)
-    return trajectory if reached.size == 0 else trajectory[: reached[0] + 1]
+    """The trajectory cut where its route progress reaches the goal, the crossing point interpolated
+    between the two steps around it (all of it if it never gets there). Without the interpolation the
+    last step overshoots the goal by up to one step length, which discrete Frechet would count."""
+    progress = np.asarray(progress, dtype=np.float64)
+    reached = np.flatnonzero(progress >= route_length)
+    if reached.size == 0:
+        return trajectory
+    first = reached[0]
+    if first == 0:
+        return trajectory[:1]
+    before, after = progress[first - 1], progress[first]
+    fraction = (route_length - before) / (after - before)
+    crossing = trajectory[first - 1] + fraction * (trajectory[first] - trajectory[first - 1])
+    return np.vstack([trajectory[:first], crossing])
 
 
 def route_similarity(trajectory: np.ndarray, reference: np.ndarray, n_points: int = DEFAULT_POINTS) -> dict[str, float]:
