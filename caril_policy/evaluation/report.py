@@ -73,7 +73,6 @@ def _findings(checkpoints: dict) -> list[str]:
         for condition, results in checkpoint["conditions"].items():
             with_, without = results["overall"][WITH], results["overall"][WITHOUT]
             paired = results["paired"]
-            changed = with_["case2_share_mean"] + with_["case4_share_mean"]
             verdict = (
                 "helped"
                 if paired["rescued"] > paired["lost"]
@@ -86,9 +85,9 @@ def _findings(checkpoints: dict) -> list[str]:
                 f"{with_['n_runs']} (rescued {paired['rescued']}, lost {paired['lost']}): the correction {verdict}. "
                 f"Mean Fréchet {_number(without['frechet_mean'])} → {_number(with_['frechet_mean'])} m over all runs, "
                 f"{_number(without['frechet_completed_mean'])} → {_number(with_['frechet_completed_mean'])} m over "
-                f"completed runs. Steps in case 2 (class overrides regression): {with_['case2_share_mean']:.1%}, "
-                f"case 4 (jitter around the regression): {with_['case4_share_mean']:.1%}; "
-                f"{changed:.1%} of steps were changed at all."
+                f"completed runs. Steps in case 2 (the class bin overrides the regression): "
+                f"{with_['case2_share_mean']:.1%}; in case 4 (zero-mean jitter around the regression): "
+                f"{with_['case4_share_mean']:.1%}."
             )
     return lines
 
