@@ -229,7 +229,7 @@ def write_figures(trials: dict, final: dict, name: str, tau: float, directory: P
         figures[f"trajectories_{condition}"] = plot_trajectories(
             routes, f"{name}, {condition}: trajectories", directory / f"trajectories_{condition}.png"
         )
-        first = {route: modes[MODES[True]][0][0] for route, modes in routes.items()}
+        first = {route: modes[MODES[True]].trials[0] for route, modes in routes.items()}
         figures[f"confidence_{condition}"] = plot_confidence(
             first,
             tau,

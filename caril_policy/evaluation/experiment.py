@@ -30,6 +30,16 @@ DRIVING_METRICS = (
 
 
 @dataclass(frozen=True)
+class RouteTrials:
+    """The trials of one (condition, route, mode) with the route they drove: its reference centre line
+    and lane width."""
+
+    trials: list[Trial]
+    reference: np.ndarray
+    lane_width: float
+
+
+@dataclass(frozen=True)
 class Protocol:
     """What to run: the test world (env keyword arguments), routes, trials per route and their seeds."""
 
@@ -106,9 +116,10 @@ def run_checkpoint(name: str, loaded: tuple, protocol: Protocol, logs_dir: Path)
                 {"checkpoint": name, "condition": condition.name, "route": route, "mode": mode, "seed": trial.seed}
                 | metrics
                 | final
-                | {"final_progress": trial.final_progress, "log": str(log)}
+                | {"final_progress": trial.final_progress, "final_lateral_offset": trial.final_lateral_offset}
+                | {"log": str(log)}
             )
-        trials[(condition.name, route, mode)] = (batch, reference)
+        trials[(condition.name, route, mode)] = RouteTrials(batch, reference, reference_env.route.lane_width)
     return rows, trials
 
 

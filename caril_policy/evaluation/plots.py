@@ -9,6 +9,7 @@ from matplotlib.figure import Figure
 from PIL import Image
 from sklearn.metrics import ConfusionMatrixDisplay
 
+from caril_policy.evaluation.experiment import RouteTrials
 from caril_policy.evaluation.rollout import Trial
 
 MODE_STYLE = {
@@ -18,28 +19,40 @@ MODE_STYLE = {
 CASE_COLORS = {1: "tab:green", 2: "tab:orange", 3: "tab:gray", 4: "tab:purple"}
 
 
-def plot_trajectories(routes: dict[str, dict[str, tuple[list[Trial], np.ndarray]]], title: str, path: Path) -> Path:
-    """One panel per route: the reference centre line and every trial of each mode; departures marked x."""
-    fig = Figure(figsize=(5 * len(routes), 4.6))
-    axes = fig.subplots(1, len(routes), squeeze=False)
-    for ax, (route, modes) in zip(axes[0], routes.items(), strict=True):
-        reference = next(iter(modes.values()))[1]
-        ax.plot(reference[:, 0], reference[:, 1], color="black", lw=2.5, label="reference", zorder=1)
-        for mode, (trials, _) in modes.items():
+def plot_trajectories(routes: dict[str, dict[str, RouteTrials]], title: str, path: Path) -> Path:
+    """Per route: the reference centre line and every trial of each mode (top), and the same trials as
+    lateral offset along the route with the lane edges (bottom), where sub-metre differences show.
+    Departures are marked x."""
+    fig = Figure(figsize=(5 * len(routes), 8))
+    axes = fig.subplots(2, len(routes), squeeze=False, gridspec_kw={"height_ratios": (3, 2)})
+    for column, (route, modes) in enumerate(routes.items()):
+        top, bottom = axes[0][column], axes[1][column]
+        first = next(iter(modes.values()))
+        top.plot(first.reference[:, 0], first.reference[:, 1], color="black", lw=2.5, label="reference", zorder=1)
+        edge = first.lane_width / 2
+        for side in (-edge, edge):
+            bottom.axhline(side, color="black", lw=1.5, ls="--")
+        bottom.axhline(0, color="black", lw=0.8)
+        for mode, route_trials in modes.items():
             color, label = MODE_STYLE[mode]
-            for i, trial in enumerate(trials):
+            for i, trial in enumerate(route_trials.trials):
                 xy = trial.trajectory()
-                ax.plot(xy[:, 0], xy[:, 1], color=color, lw=0.9, alpha=0.7, label=label if i == 0 else None)
+                top.plot(xy[:, 0], xy[:, 1], color=color, lw=0.9, alpha=0.7, label=label if i == 0 else None)
+                progress, lateral = trial.progress(), trial.lateral_offset()
+                bottom.plot(progress, lateral, color=color, lw=0.8, alpha=0.7)
                 if trial.off_road:
-                    ax.plot(*xy[-1], marker="x", color=color, ms=8, mew=2)
-        ax.set_title(route)
-        ax.set_aspect("equal")
-        ax.invert_yaxis()  # highway-env's y points down the screen
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
+                    top.plot(*xy[-1], marker="x", color=color, ms=8, mew=2)
+                    bottom.plot(progress[-1], lateral[-1], marker="x", color=color, ms=8, mew=2)
+        top.set_title(route)
+        top.set_aspect("equal")
+        top.invert_yaxis()  # highway-env's y points down the screen
+        top.set_xlabel("x [m]")
+        top.set_ylabel("y [m]")
+        bottom.set_xlabel("progress along the route [m]")
+        bottom.set_ylabel("lateral offset [m] (lane edges dashed)")
     fig.legend(*axes[0][0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     return _save(fig, path)
 
 

@@ -15,7 +15,8 @@ from caril_policy.modeling_caril import CarilPolicy
 from caril_policy.steering import to_action_units
 
 # Per-step columns of a trial log; the state columns describe the car when the action was chosen (the
-# state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress).
+# state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress,
+# final_lateral_offset).
 STEP_COLUMNS = (
     "step",
     "x",
@@ -44,6 +45,7 @@ class Trial:
     steps: pd.DataFrame
     final_position: np.ndarray
     final_progress: float
+    final_lateral_offset: float
     goal_reached: bool
     off_road: bool
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
@@ -53,7 +55,12 @@ class Trial:
         return np.vstack([self.steps[["x", "y"]].to_numpy(), self.final_position])
 
     def progress(self) -> np.ndarray:
+        """(T + 1,) route progress from the spawn to the final state."""
         return np.append(self.steps["progress"].to_numpy(), self.final_progress)
+
+    def lateral_offset(self) -> np.ndarray:
+        """(T + 1,) lateral offsets from the spawn to the final state."""
+        return np.append(self.steps["lateral_offset"].to_numpy(), self.final_lateral_offset)
 
 
 def run_trials(
@@ -135,6 +142,7 @@ def _drive(policy, preprocessor, postprocessor, envs, seeds, correction, record_
             steps=pd.DataFrame(log, columns=STEP_COLUMNS),
             final_position=np.asarray(info["position"]),
             final_progress=float(info["progress"]),
+            final_lateral_offset=float(info["lateral_offset"]),
             goal_reached=bool(info["goal_reached"]),
             off_road=bool(info["off_road"]),
             frames=frames if seed == record_frames_of else [],
