@@ -12,31 +12,14 @@ import time
 
 import numpy as np
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
+from untrained_policy import untrained_policy
 
-from caril_policy import CarilConfig, CarilPolicy, make_caril_pre_post_processors
 from caril_policy.evaluation.experiment import trial_metrics
 from caril_policy.evaluation.rollout import run_trials
 from caril_policy.sim import CarilDrivingEnv
 
-IMAGE = "observation.images.front"
 CASES = (("pilotnet", 64), ("resnet18", 64), ("resnet18", 160))
 N_POINTS = 200
-
-
-def steering_policy(backbone: str, size: int):
-    """An untrained policy with its processors."""
-    config = CarilConfig(
-        backbone=backbone,
-        pretrained_backbone_weights=None,
-        device="cpu",
-        steering_scale=1.25,
-        input_features={IMAGE: PolicyFeature(FeatureType.VISUAL, (3, size, size))},
-        output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))},
-    )
-    policy = CarilPolicy(config).eval()
-    stats = {IMAGE: {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
-    return policy, *make_caril_pre_post_processors(config, stats)
 
 
 def env_alone(make_env, steps: int) -> float:
@@ -61,7 +44,7 @@ def main() -> None:
     print(f"{'backbone':9} {'size':>4} {'env alone':>10} {'B=1 steps/s':>12} {'ratio':>6} {'B=10 steps/s':>13}"
           f" {'ratio':>6} {'metrics s/trial':>16} {'of drive time':>14}")  # fmt: skip
     for backbone, size in CASES:
-        policy, pre, post = steering_policy(backbone, size)
+        policy, pre, post = untrained_policy(backbone, size)
         with torch.no_grad():  # steer exactly 0 and be sure of it: whole episodes on the straight route
             policy.model.regression_head[-1].weight.zero_()
             policy.model.regression_head[-1].bias.zero_()

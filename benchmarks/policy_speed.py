@@ -13,12 +13,10 @@ import statistics
 import time
 
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.utils.constants import ACTION
+from untrained_policy import IMAGE, untrained_policy
 
-from caril_policy import CarilConfig, CarilPolicy, correct_steering, make_caril_pre_post_processors
+from caril_policy import correct_steering
 
-IMAGE = "observation.images.front"
 SIZES = {"quickstart": 64, "paper": 160}
 BACKBONES = ("pilotnet", "resnet18", "resnet50")
 TARGETED = ("resnet18", "resnet50")
@@ -38,17 +36,7 @@ def interleaved_medians(fns: list, repeats: int, warmup: int = 5) -> list[float]
 
 
 def measure(backbone: str, size: int) -> tuple[float, float, float]:
-    config = CarilConfig(
-        backbone=backbone,
-        pretrained_backbone_weights=None,
-        device="cpu",
-        steering_scale=4.0,
-        input_features={IMAGE: PolicyFeature(FeatureType.VISUAL, (3, size, size))},
-        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (1,))},
-    )
-    policy = CarilPolicy(config).eval()
-    stats = {IMAGE: {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
-    preprocessor, postprocessor = make_caril_pre_post_processors(config, stats)
+    policy, preprocessor, postprocessor = untrained_policy(backbone, size, steering_scale=4.0)
     observation = {IMAGE: torch.rand(1, 3, size, size)}
     images = preprocessor(observation)[IMAGE]
     with torch.inference_mode():
