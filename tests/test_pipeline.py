@@ -69,7 +69,7 @@ def test_every_trial_is_logged_and_summarised(pipeline):
     trials = pd.read_csv(pipeline / "trials.csv")
     assert len(trials) == 2 * len(CONDITIONS) * len(ROUTES) * 2 * 2  # checkpoints x conditions x routes x modes x seeds
     for log in trials["log"]:
-        steps = pd.read_csv(log)
+        steps = pd.read_csv(pipeline / log)
         assert tuple(steps.columns) == STEP_COLUMNS and len(steps) > 0
         assert steps["case"].between(1, 4).all()
     seeds = trials.groupby("mode")["seed"].apply(sorted)
@@ -107,8 +107,13 @@ def test_caril_eval_rejects_bad_input_before_any_work(args, message, tmp_path, c
     assert not (tmp_path / "eval").exists()
 
 
-def test_caril_eval_never_overwrites_without_the_flag(pipeline, capsys):
+def test_caril_eval_never_overwrites_without_the_flag_nor_anything_but_its_own_output(pipeline, capsys):
     with pytest.raises(SystemExit):
         eval_cli.main(["--train-dir", str(pipeline.parent / "train"), "--output", str(pipeline)])
     assert "pass --overwrite" in capsys.readouterr().err
     assert (pipeline / "results.json").is_file()
+    raw = pipeline.parent / "raw"
+    with pytest.raises(SystemExit):
+        eval_cli.main(["--train-dir", str(pipeline.parent / "train"), "--output", str(raw), "--overwrite"])
+    assert "not a caril-eval output" in capsys.readouterr().err
+    assert (raw / "meta" / "info.json").is_file()

@@ -139,8 +139,8 @@ def validate(args) -> dict:
         raise UsageError(str(error)) from error
     if args.output.exists() and not args.overwrite:
         raise UsageError(f"{args.output} exists; pass --overwrite to replace it")
-    if args.output.exists() and not args.output.is_dir():
-        raise UsageError(f"{args.output} is a file")
+    if args.output.exists() and not (args.output / "results.json").is_file():
+        raise UsageError(f"{args.output} is not a caril-eval output (no results.json); --overwrite only replaces those")
     checkpoints = resolve_checkpoints(args)
     final = list(checkpoints.values())[-1]
     data_root = training_dataset_root(final)
@@ -162,9 +162,8 @@ def validate(args) -> dict:
 
 def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
-    output: Path = args.output
-    if output.exists():
-        shutil.rmtree(output)
+    output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
+    shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
     started = time.perf_counter()
     test_set = LeRobotDataset(repo_id=f"local/{plan['test_root'].name}", root=plan["test_root"])
@@ -210,6 +209,9 @@ def run(args, plan: dict) -> dict:
     figures = write_figures(trials, final, final_name, tau, output / "figures")
     (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
     write_report(results, figures, output / "report.md")
+    if args.output.exists():
+        shutil.rmtree(args.output)
+    output.rename(args.output)
     return results
 
 

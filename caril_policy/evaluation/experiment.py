@@ -117,7 +117,7 @@ def run_checkpoint(name: str, loaded: tuple, protocol: Protocol, logs_dir: Path)
                 | metrics
                 | final
                 | {"final_progress": trial.final_progress, "final_lateral_offset": trial.final_lateral_offset}
-                | {"log": str(log)}
+                | {"log": log.relative_to(logs_dir.parent).as_posix()}  # relative to the output directory
             )
         trials[(condition.name, route, mode)] = RouteTrials(batch, reference, reference_env.route.lane_width)
     return rows, trials
