@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -169,7 +170,16 @@ def test_hard_kill_keeps_finished_episodes_and_resume_completes(collected, tmp_p
     assert not staging.exists()
 
 
-def test_ctrl_c_then_resume(collected, tmp_path, monkeypatch, capsys):
+@pytest.fixture
+def ctrl_c_raises():
+    """Ctrl-C raises KeyboardInterrupt, as in a terminal, even where this run inherited SIGINT ignored
+    (a background job without job control does)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_then_resume(collected, tmp_path, monkeypatch, capsys, ctrl_c_raises):
     out = tmp_path / "interrupted"
     monkeypatch.setenv(TEST_INTERRUPT_ENV, "INT:2")
     assert run(out) == 130
