@@ -315,7 +315,7 @@ def test_towns_differ_and_routes_are_arcs_away_from_the_axes():
     for town in TOWNS:
         for name in ROUTE_NAMES:
             route = build_route(town, name)
-            path = route.centre_line()
+            path = route.centre_line
             assert path[:, 1].mean() > 50 and path[:, 0].mean() > 50
             headings = np.unwrap([route.heading_at(p) for p in np.linspace(0, route.length, 400)])
             assert np.abs(np.diff(headings)).max() < 0.05  # no kinks

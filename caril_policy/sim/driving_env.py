@@ -166,7 +166,6 @@ class CarilDrivingEnv(gym.Env):
         self.max_steps = int(max_steps or default_max_steps(self.route.length, self.speed, self.policy_frequency))
         self.camera = make_camera(camera, town, route, palette, image_size)
         self._video_cameras: tuple[FrontCamera, BirdEyeCamera] | None = None
-        self._reference = self.route.centre_line()
         self.road = Road(network=self.route.network)
 
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -183,7 +182,7 @@ class CarilDrivingEnv(gym.Env):
 
     def reference_path(self) -> np.ndarray:
         """(M, 2) lane-centre points at most 0.5 m apart, from the spawn's lane-centre point to the goal."""
-        return self._reference.copy()
+        return self.route.centre_line.copy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``options`` is accepted and unused."""

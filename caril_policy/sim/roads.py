@@ -144,6 +144,9 @@ class RoutePoint(NamedTuple):
     progress: float  # along the route from the spawn [m]
 
 
+CENTRE_LINE_SPACING = 0.5  # [m]
+
+
 @dataclass(frozen=True, eq=False)
 class Route:
     """A lane sequence through a road network; progress is 0 at the spawn and ``length`` at the goal."""
@@ -183,11 +186,14 @@ class Route:
             s, r = self.lanes[lane].local_coordinates(position)
         return RoutePoint(lane, float(s), float(r), self.starts[lane] + float(s))
 
-    def centre_line(self, start: float = 0.0, end: float | None = None, spacing: float = 0.5) -> np.ndarray:
-        """(M, 2) lane-centre points from progress ``start`` to ``end`` (default: the goal), both included."""
-        end = self.length if end is None else end
-        count = max(math.ceil((end - start) / spacing), 1) + 1
-        return np.array([self.position(p) for p in np.linspace(start, end, count)])
+    @functools.cached_property
+    def centre_line(self) -> np.ndarray:
+        """(M, 2) read-only lane-centre points at most ``CENTRE_LINE_SPACING`` apart, from the spawn
+        (progress 0) to the goal, both included; computed once per route."""
+        count = max(math.ceil(self.length / CENTRE_LINE_SPACING), 1) + 1
+        points = np.array([self.position(p) for p in np.linspace(0.0, self.length, count)])
+        points.flags.writeable = False
+        return points
 
 
 def _add_edge(network: RoadNetwork, nodes: tuple[str, str], lane: AbstractLane, neighbour: AbstractLane):
