@@ -41,6 +41,7 @@ from caril_policy.data.metadata import DEFAULT_NUM_BINS, read_caril_metadata
 from caril_policy.data.recording import record_pending
 from caril_policy.data.shards import Staging, staging_dir_for
 from caril_policy.data.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
+from caril_policy.sim.driving_env import DEFAULT_INITIAL_OFFSET, DEFAULT_POLICY_FREQUENCY, DEFAULT_SPEED
 
 DEFAULT_TOWNS = ("town_a", "town_b")
 DEFAULT_ROUTES = ("mixed", "straight", "one_turn", "two_turn")
@@ -73,8 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--image-size", default="64", help="camera image size: N (square) or HxW")
     what.add_argument("--camera", default="front", help="camera: front or bev")
     what.add_argument("--palette", default="default", help="colour palette of the world")
-    what.add_argument("--speed", type=float, default=8.0, help="vehicle speed [m/s]")
-    what.add_argument("--fps", type=int, default=10, help="policy frequency of the env = dataset fps")
+    what.add_argument("--speed", type=float, default=DEFAULT_SPEED, help="vehicle speed [m/s]")
+    what.add_argument(
+        "--fps", type=int, default=DEFAULT_POLICY_FREQUENCY, help="policy frequency of the env = dataset fps"
+    )
     what.add_argument(
         "--lane-margin",
         type=float,
@@ -90,7 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="OU noise scale [action units / sqrt(s)]; 0 = pure expert (0.3 leaves the lane in most episodes)",
     )
     noise.add_argument(
-        "--initial-offset", type=float, default=0.5, help="max |lateral| spawn offset [m] (clipped to the lane)"
+        "--initial-offset",
+        type=float,
+        default=DEFAULT_INITIAL_OFFSET,
+        help="max |lateral| spawn offset [m] (clipped to the lane)",
     )
     noise.add_argument("--initial-heading", type=float, default=5.0, help="max |heading| spawn offset [deg]")
     noise.add_argument("--seed", type=int, default=0, help="base seed; each episode's seed derives from it")

@@ -32,6 +32,7 @@ from caril_policy.evaluation.plots import plot_confidence, plot_confusion_matrix
 from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
 from caril_policy.json_values import to_jsonable
+from caril_policy.sim.driving_env import DEFAULT_INITIAL_OFFSET
 from caril_policy.sim.roads import TOWNS, check_town_and_route
 
 TEST_ROUTES = ("straight", "one_turn", "two_turn")
@@ -58,7 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     world.add_argument("--trials", type=int, default=10, help="trials per route and mode (paper: 10)")
     world.add_argument("--seed", type=int, default=0, help="seed of the first trial; trial i uses seed + i")
-    world.add_argument("--initial-offset", type=float, default=0.5, help="max spawn offset from the lane centre [m]")
+    world.add_argument(
+        "--initial-offset", type=float, default=DEFAULT_INITIAL_OFFSET, help="max spawn offset from the lane centre [m]"
+    )
     parser.add_argument("--n-points", type=int, default=DEFAULT_POINTS, help="resampled points per curve")
     parser.add_argument("--device", default="cpu", help="torch device for the policy")
     parser.add_argument("--output", type=Path, default=Path("outputs/eval"), help="output directory")

@@ -43,6 +43,10 @@ from caril_policy.sim.roads import Route, build_route, check_town_and_route
 
 ENV_ID = "caril/Driving-v0"
 SIMULATION_FREQUENCY = 20  # [Hz]
+# The world's defaults, shared by the env, its LeRobot config, caril-collect and caril-eval.
+DEFAULT_SPEED = 8.0  # [m/s]
+DEFAULT_POLICY_FREQUENCY = 10  # [Hz], also the dataset fps
+DEFAULT_INITIAL_OFFSET = 0.5  # [m]
 # Steering angle for action +-1: what caril-collect's automatic choice gives for its default noise.
 DEFAULT_STEERING_RANGE = math.radians(30)
 RENDER_SIZE = (240, 240)  # each half of render()'s frame
@@ -111,12 +115,12 @@ class CarilDrivingEnv(gym.Env):
         image_size: tuple[int, int] = (160, 160),
         camera: str = "front",
         palette: str = "default",
-        speed: float = 8.0,
-        policy_frequency: int = 10,
+        speed: float = DEFAULT_SPEED,
+        policy_frequency: int = DEFAULT_POLICY_FREQUENCY,
         steering_range: float = DEFAULT_STEERING_RANGE,
         lane_margin: float = 0.0,
         max_steps: int | None = None,
-        initial_offset: float = 0.5,
+        initial_offset: float = DEFAULT_INITIAL_OFFSET,
         initial_heading: float = 0.0,
         disturbance_sigma: float = 0.0,
         disturbance_theta: float = 0.15,

@@ -14,7 +14,14 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES
 
-from caril_policy.sim.driving_env import DEFAULT_STEERING_RANGE, ENV_ID, default_max_steps
+from caril_policy.sim.driving_env import (
+    DEFAULT_INITIAL_OFFSET,
+    DEFAULT_POLICY_FREQUENCY,
+    DEFAULT_SPEED,
+    DEFAULT_STEERING_RANGE,
+    ENV_ID,
+    default_max_steps,
+)
 from caril_policy.sim.roads import build_route, check_town_and_route
 
 ENV_TYPE = "caril_driving"
@@ -28,15 +35,15 @@ class CarilDrivingEnvConfig(EnvConfig):
 
     task: str | None = "two_turn"
     town: str = "town_b"
-    fps: int = 10
+    fps: int = DEFAULT_POLICY_FREQUENCY
     image_height: int = 160
     image_width: int = 160
     camera: str = "front"
     palette: str = "default"
-    speed: float = 8.0
+    speed: float = DEFAULT_SPEED
     steering_range: float = DEFAULT_STEERING_RANGE
     lane_margin: float = 0.0
-    initial_offset: float = 0.5
+    initial_offset: float = DEFAULT_INITIAL_OFFSET
     initial_heading: float = 0.0
     disturbance_sigma: float = 0.0
     disturbance_theta: float = 0.15
