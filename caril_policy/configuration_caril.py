@@ -39,6 +39,9 @@ class CarilConfig(PreTrainedConfig):
         steering_scale: Action units -> model units factor before clipping to [-1, 1] [4].
         steering_range_rad: The env's steering angle for action +-1; recorded so evaluators can rebuild
             the driving world the data came from. Not used by the network.
+        world: The driving world the training data were recorded in (the dataset's ``meta/caril.json``
+            ``"world"``, a :class:`~caril_policy.sim.world.World` as a dict), so that the checkpoint
+            carries it to ``caril-eval`` whatever directory that runs from. Not used by the network.
 
     Loss: ``regression_loss_weight * MSE + classification_loss_weight * cross-entropy`` [0.5, 0.5].
 
@@ -77,6 +80,7 @@ class CarilConfig(PreTrainedConfig):
 
     steering_scale: float | None = None
     steering_range_rad: float | None = None
+    world: dict | None = None
 
     regression_loss_weight: float = 0.5
     classification_loss_weight: float = 0.5

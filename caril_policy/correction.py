@@ -18,6 +18,7 @@ Confidence is ``max(probs)`` with ties going to the lowest class index, entropy 
 ``-sum(p * log(p + 1e-8))``.
 """
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -53,15 +54,17 @@ def correct_steering(
     entropy_threshold: float = 1.5,
     n_samples: int = 10,
     mode: CorrectionMode = "sampled",
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | Sequence[torch.Generator] | None = None,
 ) -> CorrectionResult:
     """Apply Algorithm 1 to a batch: ``regression`` (B,), ``probs`` (B, N), ``edges`` (N + 1,).
 
     With ``mode="sampled"`` the random draws come from ``generator`` (on the tensors' device), so a
     seeded generator gives reproducible output; draws are made for every element whatever its case, so
-    the random stream does not depend on the cases.
+    the random stream does not depend on the cases. A sequence of B generators gives each row a stream
+    of its own (row i draws its uniforms, then its normals, from ``generator[i]``), so a row's result
+    does not depend on the other rows of the batch.
     """
-    _check_inputs(regression, probs, edges, mode, n_samples)
+    _check_inputs(regression, probs, edges, mode, n_samples, generator)
     confidence, class_bin = probs.max(dim=1)
     entropy = -torch.xlogy(probs, probs + ENTROPY_EPS).sum(dim=1)
     regression_bin = steering_to_bin(regression, edges)
@@ -76,9 +79,7 @@ def correct_steering(
     )
 
     if mode == "sampled":
-        shape = (regression.shape[0], n_samples)
-        uniform = torch.rand(shape, generator=generator, device=regression.device, dtype=regression.dtype)
-        normal = torch.randn(shape, generator=generator, device=regression.device, dtype=regression.dtype)
+        uniform, normal = _draws(regression, n_samples, generator)
         bin_value = torch.lerp(edges[class_bin], edges[class_bin + 1], uniform.mean(dim=1))
         jittered = torch.addcmul(regression, probs.std(dim=1, correction=0), normal.mean(dim=1))
     else:
@@ -93,7 +94,24 @@ def correct_steering(
     return CorrectionResult(steering, case, confidence, entropy, regression_bin, class_bin)
 
 
-def _check_inputs(regression: Tensor, probs: Tensor, edges: Tensor, mode: str, n_samples: int) -> None:
+def _draws(regression: Tensor, n_samples: int, generator) -> tuple[Tensor, Tensor]:
+    """(B, n_samples) uniform and normal draws, from one generator or from one per row."""
+    options = {"device": regression.device, "dtype": regression.dtype}
+    if generator is None or isinstance(generator, torch.Generator):
+        shape = (regression.shape[0], n_samples)
+        return torch.rand(shape, generator=generator, **options), torch.randn(shape, generator=generator, **options)
+    rows = [
+        (torch.rand(n_samples, generator=g, **options), torch.randn(n_samples, generator=g, **options))
+        for g in generator
+    ]
+    if not rows:
+        empty = torch.empty((0, n_samples), **options)
+        return empty, empty
+    uniform, normal = zip(*rows, strict=True)
+    return torch.stack(uniform), torch.stack(normal)
+
+
+def _check_inputs(regression: Tensor, probs: Tensor, edges: Tensor, mode: str, n_samples: int, generator) -> None:
     if regression.ndim != 1 or probs.ndim != 2 or probs.shape[0] != regression.shape[0]:
         raise ValueError(
             f"expected regression (B,) and probs (B, N), got {tuple(regression.shape)} and {tuple(probs.shape)}"
@@ -104,3 +122,5 @@ def _check_inputs(regression: Tensor, probs: Tensor, edges: Tensor, mode: str, n
         raise ValueError(f"unknown correction mode {mode!r}; choose one of {CORRECTION_MODES}")
     if n_samples < 1:
         raise ValueError(f"n_samples must be at least 1, got {n_samples}")
+    if not (generator is None or isinstance(generator, torch.Generator)) and len(generator) != regression.shape[0]:
+        raise ValueError(f"expected one generator per row ({regression.shape[0]}), got {len(generator)}")

@@ -122,13 +122,27 @@ class CarilPolicy(PreTrainedPolicy):
         return self.select_action(batch).unsqueeze(1)
 
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``."""
+    def select_action(
+        self,
+        batch: dict[str, Tensor],
+        *,
+        correction: bool | None = None,
+        mode: str | None = None,
+        generators: list[torch.Generator] | None = None,
+        **kwargs,
+    ) -> Tensor:
+        """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``.
+
+        ``correction`` and ``mode`` override ``config.correction_enabled`` / ``config.correction_mode``
+        for this call (an evaluator's arm chooses how the policy acts without touching its config);
+        ``generators`` (one per batch row) replace the policy's own correction generator, so each row
+        draws from a stream of its own.
+        """
         if self.training:  # dropout off; eval() walks every module, so only call it when needed
             self.eval()
         regression, logits = self.model(batch[self.image_key])
         probs = logits.softmax(dim=1)
-        correction = correct_steering(
+        result = correct_steering(
             regression,
             probs,
             self.bin_edges,
@@ -136,12 +150,13 @@ class CarilPolicy(PreTrainedPolicy):
             low_confidence=self.config.correction_low_confidence,
             entropy_threshold=self.config.correction_entropy_threshold,
             n_samples=self.config.correction_samples,
-            mode=self.config.correction_mode,
-            generator=self._correction_generator(regression.device),
+            mode=self.config.correction_mode if mode is None else mode,
+            generator=self._correction_generator(regression.device) if generators is None else generators,
         )
-        steering = correction.steering if self.config.correction_enabled else regression
+        enabled = self.config.correction_enabled if correction is None else correction
+        steering = result.steering if enabled else regression
         action = to_action_units(steering, self.config.steering_scale).unsqueeze(1)
-        self.last_step = CarilStep(regression, probs, correction, action)
+        self.last_step = CarilStep(regression, probs, result, action)
         return action
 
     def _correction_generator(self, device: torch.device) -> torch.Generator | None:
@@ -153,10 +168,13 @@ class CarilPolicy(PreTrainedPolicy):
 
 
 def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
-    """Take ``steering_scale`` / ``steering_range_rad`` from the dataset's ``meta/caril.json`` when unset."""
+    """Take ``steering_scale``, ``steering_range_rad`` and ``world`` from the dataset's ``meta/caril.json``
+    when unset."""
     recorded = {}
     if dataset_meta is not None and caril_metadata_path(dataset_meta.root).is_file():
         recorded = read_caril_metadata(dataset_meta.root)
+    if config.world is None and recorded.get("world") is not None:
+        config.world = dict(recorded["world"])
     for key in ("steering_scale", "steering_range_rad"):
         value = recorded.get(key)
         if getattr(config, key) is None:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from caril_policy.data.dart import collection_world
 from caril_policy.data.lerobot_io import (
     dataset_problem,
     hf_datasets_cache,
@@ -76,13 +77,14 @@ def aggregate(plan: dict[str, Any], staging: Staging, output: Path, recording: d
     range_deg = float(plan["steering_range_deg"])
     episodes_table = [
         {
-            k: done[i][k]
+            k: done[i].get(k)
             for k in (
                 "plan_index",
                 "town",
                 "route",
                 "repeat",
                 "seed",
+                "scenario_index",
                 "frames",
                 "goal_reached",
                 "off_road",
@@ -104,6 +106,8 @@ def aggregate(plan: dict[str, Any], staging: Staging, output: Path, recording: d
         "episodes": len(indices),
         "towns": config["towns"],
         "routes": config["routes"],
+        "scenarios": config.get("scenarios"),
+        "world": collection_world(config, plan["steering_range_rad"]).to_dict(),
         "camera": config["camera"],
         "image_size": config["image_size"],
         "fps": config["fps"],

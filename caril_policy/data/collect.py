@@ -41,10 +41,11 @@ from caril_policy.data.metadata import DEFAULT_NUM_BINS, read_caril_metadata
 from caril_policy.data.recording import record_pending
 from caril_policy.data.shards import Staging, staging_dir_for
 from caril_policy.data.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
-from caril_policy.sim.driving_env import DEFAULT_INITIAL_OFFSET, DEFAULT_POLICY_FREQUENCY, DEFAULT_SPEED
+from caril_policy.sim.world import IMAGE_SIDES, World
 
 DEFAULT_TOWNS = ("town_a", "town_b")
 DEFAULT_ROUTES = ("mixed", "straight", "one_turn", "two_turn")
+WORLD = World()  # the defaults of the world's settings
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,25 +68,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue an interrupted run from its staging directory <output>.collecting (same settings)",
     )
     what = parser.add_argument_group("what")
-    what.add_argument("--towns", default=",".join(DEFAULT_TOWNS), help="comma-separated towns")
-    what.add_argument("--routes", default=",".join(DEFAULT_ROUTES), help="comma-separated routes")
-    what.add_argument("--episodes", type=int, default=10, help="episodes per (town, route)")
-    what.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the env's)")
-    what.add_argument("--image-size", default="64", help="camera image size: N (square) or HxW")
-    what.add_argument("--camera", default="front", help="camera: front or bev")
-    what.add_argument("--palette", default="default", help="colour palette of the world")
-    what.add_argument("--speed", type=float, default=DEFAULT_SPEED, help="vehicle speed [m/s]")
+    what.add_argument("--towns", default=None, help=f"comma-separated towns (default {','.join(DEFAULT_TOWNS)})")
+    what.add_argument("--routes", default=None, help=f"comma-separated routes (default {','.join(DEFAULT_ROUTES)})")
     what.add_argument(
-        "--fps", type=int, default=DEFAULT_POLICY_FREQUENCY, help="policy frequency of the env = dataset fps"
+        "--scenarios",
+        default=None,
+        help="record random roads of this scenario distribution (e.g. train) instead of the towns' routes: "
+        "--episodes scenarios, one episode each",
+    )
+    what.add_argument("--episodes", type=int, default=10, help="episodes per (town, route), or scenarios")
+    what.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the env's)")
+    what.add_argument("--image-size", default=str(WORLD.image_size[0]), help="camera image size: N (square) or HxW")
+    what.add_argument("--camera", default=WORLD.camera, help="camera: front or bev")
+    what.add_argument("--palette", default=WORLD.palette, help="colour palette of the world")
+    what.add_argument("--speed", type=float, default=WORLD.speed, help="vehicle speed [m/s]")
+    what.add_argument(
+        "--fps", type=int, default=WORLD.policy_frequency, help="policy frequency of the env = dataset fps"
     )
     what.add_argument(
         "--lane-margin",
         type=float,
-        default=0.0,
+        default=WORLD.lane_margin,
         help="extra metres beyond the lane edge before an episode ends off-road",
     )
     noise = parser.add_argument_group("noise and starts")
-    noise.add_argument("--noise-theta", type=float, default=0.15, help="OU mean reversion [1/s]")
+    noise.add_argument("--noise-theta", type=float, default=WORLD.disturbance_theta, help="OU mean reversion [1/s]")
     noise.add_argument(
         "--noise-sigma",
         type=float,
@@ -95,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     noise.add_argument(
         "--initial-offset",
         type=float,
-        default=DEFAULT_INITIAL_OFFSET,
+        default=WORLD.initial_offset,
         help="max |lateral| spawn offset [m] (clipped to the lane)",
     )
     noise.add_argument("--initial-heading", type=float, default=5.0, help="max |heading| spawn offset [deg]")
@@ -149,8 +156,6 @@ def _parse_image_size(text: str) -> tuple[int, int]:
         values = values * 2
     if len(values) != 2 or any(v <= 0 for v in values):
         raise UsageError(f"--image-size must be positive: N or HxW, got {text!r}")
-    from caril_policy.sim.driving_env import IMAGE_SIDES
-
     low, high = IMAGE_SIDES
     if not all(low <= v <= high for v in values):
         raise UsageError(f"--image-size sides must be from {low} to {high}, got {text!r}")
@@ -173,10 +178,17 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
     """Validate the command line; the returned config fixes the data (it is the plan's identity)."""
     from highway_env.vehicle.kinematics import Vehicle
 
-    from caril_policy.sim import CAMERAS, MAX_STEERING_ANGLE, PALETTES, ROUTE_NAMES, TOWNS
+    from caril_policy.sim import CAMERAS, DISTRIBUTIONS, MAX_STEERING_ANGLE, PALETTES, ROUTE_NAMES, TOWNS
 
-    towns = _parse_list(args.towns, list(TOWNS), "towns")
-    routes = _parse_list(args.routes, list(ROUTE_NAMES), "routes")
+    if args.scenarios is not None:
+        if args.towns is not None or args.routes is not None:
+            raise UsageError("--scenarios records random roads; it excludes --towns and --routes")
+        if args.scenarios not in DISTRIBUTIONS:
+            raise UsageError(f"unknown scenario distribution {args.scenarios!r}; valid: {', '.join(DISTRIBUTIONS)}")
+        towns, routes = [args.scenarios], []
+    else:
+        towns = _parse_list(args.towns or ",".join(DEFAULT_TOWNS), list(TOWNS), "towns")
+        routes = _parse_list(args.routes or ",".join(DEFAULT_ROUTES), list(ROUTE_NAMES), "routes")
     if args.episodes <= 0:
         raise UsageError(f"--episodes must be positive, got {args.episodes}")
     if args.max_steps is not None and args.max_steps <= 0:
@@ -214,6 +226,7 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
         "repo_id": repo_id,
         "towns": towns,
         "routes": routes,
+        "scenarios": args.scenarios,
         "episodes_per_route": args.episodes,
         "max_steps": args.max_steps,
         "image_size": list(image_size),
@@ -312,9 +325,14 @@ def main(argv: list[str] | None = None) -> int:
     else:
         plan = new_plan(config, staging, argv)
     plan = plan_for_run(plan, config)
+    what = (
+        f"{config['scenarios']} scenarios 0-{config['episodes_per_route'] - 1}"
+        if config["scenarios"]
+        else f"{', '.join(config['towns'])} x {', '.join(config['routes'])} x {config['episodes_per_route']}"
+    )
     print(
-        f"collecting {len(plan['episodes'])} episodes ({', '.join(config['towns'])} x {', '.join(config['routes'])} "
-        f"x {config['episodes_per_route']}) at {config['image_size'][0]}x{config['image_size'][1]}, steering range "
+        f"collecting {len(plan['episodes'])} episodes ({what}) at "
+        f"{config['image_size'][0]}x{config['image_size'][1]}, steering range "
         f"{plan['steering_range_deg']:g} deg, {config['workers']} worker(s); staging in {staging.root}"
     )
     try:

@@ -21,7 +21,23 @@ def plan_identity(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def plan_episodes(config: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every (town, route, repeat) episode in plan order, with its seed."""
+    """Every (town, route, repeat) episode in plan order, with its seed; for a scenario collection,
+    one episode on each of the distribution's first ``episodes_per_route`` scenarios (record stream)."""
+    if config.get("scenarios"):
+        from caril_policy.sim import draw_scenarios
+
+        scenarios = draw_scenarios(config["scenarios"], config["episodes_per_route"], config["seed"], "record")
+        return [
+            {
+                "plan_index": i,
+                "town": s.suite,
+                "route": s.route.name,
+                "repeat": 0,
+                "seed": s.seed,
+                "scenario_index": s.index,
+            }
+            for i, s in enumerate(scenarios)
+        ]
     episodes = []
     for town in config["towns"]:
         for route in config["routes"]:

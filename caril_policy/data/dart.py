@@ -17,13 +17,12 @@ def episode_seed(base_seed: int, town: str, route: str, repeat: int, stream: str
     return int(np.random.SeedSequence(words).generate_state(1, dtype=np.uint32)[0])
 
 
-def make_env(config: dict[str, Any], town: str, route: str, steering_range_rad: float, image_size=None):
-    """The driving env of a collection's episode; ``image_size`` overrides the config's (pilot runs)."""
-    from caril_policy.sim import CarilDrivingEnv
+def collection_world(config: dict[str, Any], steering_range_rad: float, image_size=None):
+    """The :class:`~caril_policy.sim.world.World` a collection records in (no disturbance: the noise is
+    the expert's); ``image_size`` overrides the config's (pilot runs)."""
+    from caril_policy.sim import World
 
-    return CarilDrivingEnv(
-        town=town,
-        route=route,
+    return World(
         image_size=tuple(image_size or config["image_size"]),
         camera=config["camera"],
         palette=config["palette"],
@@ -34,8 +33,25 @@ def make_env(config: dict[str, Any], town: str, route: str, steering_range_rad: 
         max_steps=config["max_steps"],
         initial_offset=config["initial_offset_m"],
         initial_heading=math.radians(config["initial_heading_deg"]),
-        disturbance_sigma=0.0,
     )
+
+
+def episode_route(config: dict[str, Any], town: str, route: str, index: int | None = None, stream: str = "record"):
+    """The road of an episode: route ``route`` of town ``town``, or scenario ``index`` of the
+    distribution named by ``config["scenarios"]`` (then ``town`` is that name)."""
+    from caril_policy.sim import draw_scenario
+    from caril_policy.sim.roads import town_route
+
+    if config.get("scenarios"):
+        return draw_scenario(config["scenarios"], index, config["seed"], stream).route
+    return town_route(town, route)
+
+
+def make_env(config: dict[str, Any], route, steering_range_rad: float, image_size=None):
+    """The driving env of a collection's episode on the road ``route`` (a RouteSpec)."""
+    from caril_policy.sim import CarilDrivingEnv
+
+    return CarilDrivingEnv(route=route, world=collection_world(config, steering_range_rad, image_size))
 
 
 def drive(env, seed: int, config: dict[str, Any], on_frame=None) -> dict[str, Any]:

@@ -95,6 +95,7 @@ def split_caril(plan: dict, split: str, summary: dict, result: dict) -> dict:
         "label_quantiles": stats["label_quantiles"],
         "camera": source.get("camera"),
         "image_size": source.get("image_size"),
+        "world": source.get("world"),
         "fps": plan["meta"].fps,
         "columns": {k: v for k, v in COLUMN_DOCS.items() if k in plan["meta"].features or k.startswith("source.")},
         "source": {

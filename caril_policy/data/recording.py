@@ -10,7 +10,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from caril_policy.data.dart import drive, make_env
+from caril_policy.data.dart import drive, episode_route, make_env
 from caril_policy.data.lerobot_io import cache_task_index, lerobot_speedups, quiet_datasets
 from caril_policy.data.metadata import build_task, raw_frame
 from caril_policy.data.shards import Staging
@@ -57,7 +57,8 @@ def record_episode(
     key = (episode["town"], episode["route"])
     envs = {} if envs is None else envs
     if key not in envs:
-        envs[key] = make_env(config, *key, plan["steering_range_rad"])
+        route = episode_route(config, *key, episode.get("scenario_index"))
+        envs[key] = make_env(config, route, plan["steering_range_rad"])
     env = envs[key]
     tmp_root = staging.tmp_path(episode["plan_index"])
     if tmp_root.exists():

@@ -8,10 +8,32 @@ from typing import Any
 
 import numpy as np
 
-from caril_policy.data.dart import drive, episode_seed, make_env
+from caril_policy.data.dart import drive, episode_route, episode_seed, make_env
 
 RANGE_STEP_DEG = 5.0
 PILOT_IMAGE_SIZE = (16, 16)
+PILOT_SCENARIOS_PER_EPISODE = 4
+
+
+def pilot_roads(config: dict[str, Any]) -> list[tuple[Any, list[int]]]:
+    """(road, episode seeds) of the pilot runs: ``pilot_episodes_per_route`` episodes of every (town,
+    route), or, for a scenario collection, that many times ``PILOT_SCENARIOS_PER_EPISODE`` scenarios of
+    the distribution (a pilot stream of their own), one episode each."""
+    repeats = range(config["pilot_episodes_per_route"])
+    if config.get("scenarios"):
+        indices = range(config["pilot_episodes_per_route"] * PILOT_SCENARIOS_PER_EPISODE)
+        return [
+            (episode_route(config, "", "", i, stream="pilot"), [episode_seed(config["seed"], "", "", i, "pilot")])
+            for i in indices
+        ]
+    return [
+        (
+            episode_route(config, town, route),
+            [episode_seed(config["seed"], town, route, r, stream="pilot") for r in repeats],
+        )
+        for town in config["towns"]
+        for route in config["routes"]
+    ]
 
 
 def choose_steering_range(config: dict[str, Any], log=print) -> tuple[float, dict[str, Any]]:
@@ -28,13 +50,11 @@ def choose_steering_range(config: dict[str, Any], log=print) -> tuple[float, dic
     def pilot(range_deg: float) -> np.ndarray:
         started = time.perf_counter()
         angles = []
-        for town in config["towns"]:
-            for route in config["routes"]:
-                env = make_env(config, town, route, math.radians(range_deg), config["pilot_image_size"])
-                for repeat in range(config["pilot_episodes_per_route"]):
-                    seed = episode_seed(config["seed"], town, route, repeat, stream="pilot")
-                    angles.append(np.degrees(np.abs(drive(env, seed, config)["expert_steering"])))
-                env.close()
+        for road, seeds in pilot_roads(config):
+            env = make_env(config, road, math.radians(range_deg), config["pilot_image_size"])
+            for seed in seeds:
+                angles.append(np.degrees(np.abs(drive(env, seed, config)["expert_steering"])))
+            env.close()
         angles = np.concatenate(angles)
         share = float((angles > range_deg + 1e-9).mean())
         pilots.append(

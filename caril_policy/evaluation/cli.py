@@ -1,9 +1,12 @@
-"""``caril-eval``: the paper's experiment for trained checkpoints, written as report.md and results.json.
+"""``caril-eval``: the closed-loop experiment for trained runs, written as report.md and results.json.
 
-    caril-eval --train-dir outputs/demo/train --output outputs/demo/eval
+    caril-eval --train-dir outputs/demo/train/seed_1 --train-dir outputs/demo/train/seed_2 \\
+        --output outputs/demo/eval
 
-evaluates the first (early) and last (final) checkpoints of a lerobot-train run: offline metrics on the
-prepared test split, then closed-loop trials per condition and route with and without correction.
+Each ``--train-dir`` is one training run (a lerobot-train output_dir); its last checkpoint (and its
+first with ``--checkpoints first,last``) is evaluated. Offline: the classification report on the
+prepared test split. Closed loop: every arm (``--arms``) drives every condition's scenarios (the
+same for every arm and run); results are per run and pooled, with intervals and paired tests.
 """
 
 import argparse
@@ -14,31 +17,23 @@ import time
 from pathlib import Path
 
 import pandas as pd
-from lerobot.datasets import LeRobotDataset
 
 from caril_policy.cli_support import UsageError, parse_and_validate
 from caril_policy.configuration_caril import CarilConfig
-from caril_policy.data.metadata import caril_metadata_path, read_caril_metadata
+from caril_policy.evaluation.arms import ARMS, DEFAULT_ARMS, check_arms, load_policy
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
-from caril_policy.evaluation.experiment import (
-    MODES,
-    Protocol,
-    condition_results,
-    load_checkpoint,
-    run_checkpoint,
-)
-from caril_policy.evaluation.offline_metrics import offline_metrics, predict_dataset
-from caril_policy.evaluation.plots import plot_confidence, plot_confusion_matrix, plot_trajectories, write_camera_gif
+from caril_policy.evaluation.experiment import Protocol, condition_results, run_checkpoint
+from caril_policy.evaluation.figures import write_figures
+from caril_policy.evaluation.offline_metrics import offline_metrics, predict_dataset, run_spread
 from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
 from caril_policy.json_values import to_jsonable
-from caril_policy.sim.driving_env import DEFAULT_INITIAL_OFFSET
-from caril_policy.sim.roads import TOWNS, check_town_and_route
+from caril_policy.sim.roads import TOWNS
+from caril_policy.sim.scenarios import DISTRIBUTIONS
+from caril_policy.sim.world import World
 
-TEST_ROUTES = ("straight", "one_turn", "two_turn")
 IMAGE_PREFIX = "observation.images."
-# Env settings taken from the training data's collection record when it has them.
-RECORDED_WORLD = {"speed": "speed", "policy_frequency": "fps", "lane_margin": "lane_margin"}
+CHECKPOINT_CHOICES = ("last", "first,last")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,22 +41,33 @@ def build_parser() -> argparse.ArgumentParser:
         prog="caril-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
     source = parser.add_argument_group("what to evaluate")
-    source.add_argument("--train-dir", type=Path, help="a lerobot-train output_dir: its first and last checkpoints")
     source.add_argument(
-        "--checkpoint", action="append", default=[], help="a pretrained_model dir or Hub repo id (repeatable)"
+        "--train-dir",
+        type=Path,
+        action="append",
+        default=[],
+        help="a lerobot-train output_dir (repeatable: one per run)",
+    )
+    source.add_argument(
+        "--checkpoint", action="append", default=[], help="a pretrained_model dir (repeatable: one run each)"
+    )
+    source.add_argument(
+        "--checkpoints", default="last", choices=CHECKPOINT_CHOICES, help="which checkpoints of each --train-dir"
     )
     source.add_argument("--test-dataset", type=Path, help="prepared test split (default: beside the training split)")
-    world = parser.add_argument_group("the test world")
-    world.add_argument("--town", default="town_b", help=f"test town, one of {list(TOWNS)} (default town_b)")
-    world.add_argument("--routes", default=",".join(TEST_ROUTES), help="comma-separated routes")
+    source.add_argument(
+        "--arms", default=",".join(DEFAULT_ARMS), help=f"comma-separated, from {list(ARMS)} (default: %(default)s)"
+    )
+    world = parser.add_argument_group("the test scenarios")
     world.add_argument(
         "--conditions", default=",".join(DEFAULT_CONDITIONS), help=f"comma-separated, from {list(CONDITIONS)}"
     )
-    world.add_argument("--trials", type=int, default=10, help="trials per route and mode (paper: 10)")
-    world.add_argument("--seed", type=int, default=0, help="seed of the first trial; trial i uses seed + i")
     world.add_argument(
-        "--initial-offset", type=float, default=DEFAULT_INITIAL_OFFSET, help="max spawn offset from the lane centre [m]"
+        "--scenarios", type=int, default=30, help=f"scenarios per condition of a distribution ({list(DISTRIBUTIONS)})"
     )
+    world.add_argument("--town", default="town_b", help=f"the paper suite's town, one of {list(TOWNS)}")
+    world.add_argument("--trials", type=int, default=10, help="the paper suite's trials per route (paper: 10)")
+    world.add_argument("--seed", type=int, default=0, help="base seed of the scenarios")
     parser.add_argument("--n-points", type=int, default=DEFAULT_POINTS, help="resampled points per curve")
     parser.add_argument("--device", default="cpu", help="torch device for the policy")
     parser.add_argument("--output", type=Path, default=Path("outputs/eval"), help="output directory")
@@ -73,22 +79,58 @@ def _split(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
 
-def resolve_checkpoints(args) -> dict[str, str]:
-    """Checkpoint name -> path: the first and last of ``--train-dir`` and every ``--checkpoint``."""
-    checkpoints = {}
-    if args.train_dir is not None:
-        steps = sorted(p for p in (args.train_dir / "checkpoints").glob("[0-9]*") if (p / "pretrained_model").is_dir())
-        if not steps:
-            raise UsageError(
-                f"no checkpoints under {args.train_dir / 'checkpoints'} (is it a lerobot-train output_dir?)"
-            )
-        for step in dict.fromkeys([steps[0], steps[-1]]):
-            checkpoints[f"step_{int(step.name)}"] = str(step / "pretrained_model")
+def _train_dir_checkpoints(train_dir: Path, which: str) -> dict[str, str]:
+    steps = sorted(
+        (p for p in (train_dir / "checkpoints").glob("[0-9]*") if (p / "pretrained_model").is_dir()),
+        key=lambda p: int(p.name),
+    )
+    if not steps:
+        raise UsageError(f"no checkpoints under {train_dir / 'checkpoints'} (is it a lerobot-train output_dir?)")
+    chosen = [steps[-1]] if which == "last" else list(dict.fromkeys([steps[0], steps[-1]]))
+    return {f"step_{int(step.name)}": str(step / "pretrained_model") for step in chosen}
+
+
+def resolve_runs(args) -> dict[str, dict[str, str]]:
+    """Run name -> checkpoint label -> path, for every ``--train-dir`` and ``--checkpoint``; every run
+    must have the same checkpoint labels (so checkpoints pool across runs)."""
+    runs: dict[str, dict[str, str]] = {}
+
+    def add(name: str, checkpoints: dict[str, str]) -> None:
+        unique = name
+        while unique in runs:
+            unique += "_"
+        runs[unique] = checkpoints
+
+    for train_dir in args.train_dir:
+        add(train_dir.resolve().name, _train_dir_checkpoints(train_dir, args.checkpoints))
     for path in args.checkpoint:
-        checkpoints[Path(path).parent.name if Path(path).name == "pretrained_model" else Path(path).name] = path
-    if not checkpoints:
-        raise UsageError("give --train-dir or at least one --checkpoint")
-    return checkpoints
+        if not (Path(path) / "config.json").is_file():
+            raise UsageError(f"--checkpoint {path}: no config.json there (give a pretrained_model directory)")
+        add(Path(path).parent.name if Path(path).name == "pretrained_model" else Path(path).name, {"final": path})
+    if not runs:
+        raise UsageError("give at least one --train-dir or --checkpoint")
+    labels = {tuple(checkpoints) for checkpoints in runs.values()}
+    if len(labels) > 1:
+        raise UsageError(f"the runs have different checkpoints {sorted(labels)}; evaluate runs of the same length")
+    return runs
+
+
+def trained_world(config: CarilConfig) -> World:
+    """The world a checkpoint's training data were recorded in (carried in its config), with the
+    policy's camera, image size and steering range, and no step limit but the route's own."""
+    key = config.image_feature_key
+    if not key.startswith(IMAGE_PREFIX):
+        raise UsageError(f"the policy drives from {key!r}; the driving world provides {IMAGE_PREFIX}<camera>")
+    if config.steering_range_rad is None:
+        raise UsageError("the checkpoint records no steering_range_rad; it was not trained on a caril-collect dataset")
+    _, height, width = config.image_features[key].shape
+    recorded = World.from_dict(config.world) if config.world else World()
+    return recorded.replace(
+        camera=key.removeprefix(IMAGE_PREFIX),
+        image_size=(height, width),
+        steering_range=config.steering_range_rad,
+        max_steps=None,
+    )
 
 
 def training_dataset_root(checkpoint: str) -> Path | None:
@@ -100,158 +142,131 @@ def training_dataset_root(checkpoint: str) -> Path | None:
     return Path(root) if root else None
 
 
-def test_world(config: CarilConfig, town: str, initial_offset: float, data_root: Path | None) -> dict:
-    """Env keyword arguments matching what a policy was trained on: its camera, image size and steering
-    range, and the recorded speed, control rate and lane margin when the training data has them."""
-    key = config.image_feature_key
-    if not key.startswith(IMAGE_PREFIX):
-        raise UsageError(f"the policy drives from {key!r}; the driving world provides {IMAGE_PREFIX}<camera>")
-    if config.steering_range_rad is None:
-        raise UsageError("the checkpoint records no steering_range_rad; it was not trained on a caril-collect dataset")
-    _, height, width = config.image_features[key].shape
-    world = {
-        "town": town,
-        "camera": key.removeprefix(IMAGE_PREFIX),
-        "image_size": (height, width),
-        "steering_range": config.steering_range_rad,
-        "initial_offset": initial_offset,
-    }
-    if data_root is not None and caril_metadata_path(data_root).is_file():
-        meta = read_caril_metadata(data_root)
-        collection = meta.get("collection") or meta.get("source", {}).get("collection") or {}
-        world |= {name: collection[key] for name, key in RECORDED_WORLD.items() if key in collection}
-    return world
-
-
 def validate(args) -> dict:
     """Everything the run needs, checked before any work starts."""
-    if args.trials <= 0:
-        raise UsageError(f"--trials must be positive, got {args.trials}")
-    if args.n_points < 10:
-        raise UsageError(f"--n-points must be at least 10, got {args.n_points}")
-    if args.initial_offset < 0:
-        raise UsageError(f"--initial-offset must be >= 0, got {args.initial_offset}")
-    routes, conditions = _split(args.routes), _split(args.conditions)
-    if not routes:
-        raise UsageError("--routes is empty")
+    for name, value, low in (
+        ("--trials", args.trials, 1),
+        ("--scenarios", args.scenarios, 1),
+        ("--n-points", args.n_points, 10),
+    ):
+        if value < low:
+            raise UsageError(f"{name} must be at least {low}, got {value}")
+    if args.town not in TOWNS:
+        raise UsageError(f"unknown town {args.town!r}; valid choices: {', '.join(TOWNS)}")
     try:
-        for route in routes:
-            check_town_and_route(args.town, route)
-        conditions = check_conditions(conditions)
+        conditions = check_conditions(_split(args.conditions))
+        arms = check_arms(_split(args.arms))
     except ValueError as error:
         raise UsageError(str(error)) from error
+    if not conditions or not arms:
+        raise UsageError("--conditions and --arms must name at least one each")
     if args.output.exists() and not args.overwrite:
         raise UsageError(f"{args.output} exists; pass --overwrite to replace it")
     if args.output.exists() and not (args.output / "results.json").is_file():
         raise UsageError(f"{args.output} is not a caril-eval output (no results.json); --overwrite only replaces those")
-    checkpoints = resolve_checkpoints(args)
-    final = list(checkpoints.values())[-1]
-    data_root = training_dataset_root(final)
-    worlds = [
-        test_world(CarilConfig.from_pretrained(p), args.town, args.initial_offset, data_root)
-        for p in checkpoints.values()
-    ]
-    if any(world != worlds[0] for world in worlds):
-        raise UsageError(f"the checkpoints were trained for different worlds: {worlds}")
+    runs = resolve_runs(args)
+    paths = [path for checkpoints in runs.values() for path in checkpoints.values()]
+    worlds = {trained_world(CarilConfig.from_pretrained(p)) for p in paths}
+    if len(worlds) > 1:
+        raise UsageError(f"the checkpoints were trained for different worlds: {sorted(map(str, worlds))}")
+    data_root = training_dataset_root(paths[-1])
     test_root = args.test_dataset or (data_root.parent / "test" if data_root is not None else None)
     if test_root is None or not (test_root / "meta" / "info.json").is_file():
         raise UsageError(f"no test split at {test_root}; pass --test-dataset <prepared>/test")
-    return {
-        "checkpoints": checkpoints,
-        "protocol": Protocol(worlds[0], tuple(routes), args.trials, args.seed, tuple(conditions), args.n_points),
-        "test_root": test_root,
-    }
+    protocol = Protocol(
+        world=worlds.pop(),
+        arms=tuple(arm.name for arm in arms),
+        conditions=tuple(conditions),
+        scenarios=args.scenarios,
+        seed=args.seed,
+        paper_town=args.town,
+        paper_trials=args.trials,
+        n_points=args.n_points,
+    )
+    return {"runs": runs, "protocol": protocol, "test_root": test_root}
 
 
 def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
+    from lerobot.datasets import LeRobotDataset
+
     output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
     started = time.perf_counter()
     test_set = LeRobotDataset(repo_id=f"local/{plan['test_root'].name}", root=plan["test_root"])
     protocol: Protocol = plan["protocol"]
-    runs, checkpoint_results, trials = [], {}, {}
-    for name, path in plan["checkpoints"].items():
-        loaded = load_checkpoint(path, args.device)
-        predictions = predict_dataset(loaded[0], loaded[1], test_set)
-        classification = offline_metrics(predictions, loaded[0].config.num_bins, loaded[0].config.steering_scale)
-        rows, trials = run_checkpoint(name, loaded, protocol, output / "trials")
-        runs += rows
-        frame = pd.DataFrame(rows)
-        checkpoint_results[name] = {
-            "path": path,
-            "classification": classification,
-            "conditions": {c.name: condition_results(frame[frame["condition"] == c.name]) for c in protocol.conditions},
+    rows, classification, kept = [], {}, {}
+    for run_index, (run_name, checkpoints) in enumerate(plan["runs"].items()):
+        for label, path in checkpoints.items():
+            loaded = load_policy(path, args.device)
+            config = loaded.policy.config
+            predictions = predict_dataset(loaded.policy, loaded.preprocessor, test_set)
+            classification.setdefault(label, {})[run_name] = offline_metrics(
+                predictions, config.num_bins, config.steering_scale
+            )
+            keep = run_index == 0
+            new_rows, trials = run_checkpoint((run_index, run_name), label, loaded, protocol, output / "trials", keep)
+            rows += new_rows
+            if keep:
+                kept[label] = trials
+    frame = pd.DataFrame(rows)
+    frame.to_csv(output / "trials.csv", index=False)
+    labels = list(next(iter(plan["runs"].values())))
+    checkpoints = {
+        label: {
+            "classification": classification[label],
+            "classification_spread": run_spread(classification[label]),
+            "conditions": {
+                c.name: condition_results(
+                    frame[(frame["checkpoint"] == label) & (frame["condition"] == c.name)], protocol.arms, c
+                )
+                for c in protocol.conditions
+            },
         }
-    final_name = list(plan["checkpoints"])[-1]
-    final = checkpoint_results[final_name]
-    pd.DataFrame(runs).to_csv(output / "trials.csv", index=False)
-    headline = protocol.conditions[0].name
+        for label in labels
+    }
+    final = checkpoints[labels[-1]]
+    headline = next((c.name for c in protocol.conditions if c.suite == "paper"), protocol.conditions[0].name)
+    first_run = next(iter(plan["runs"]))
     results = {
         "setup": {
-            "checkpoints": plan["checkpoints"],
-            "final_checkpoint": final_name,
+            "runs": plan["runs"],
+            "n_training_runs": len(plan["runs"]),
+            "checkpoints": labels,
+            "final_checkpoint": labels[-1],
             "test_dataset": str(plan["test_root"]),
-            "world": {**protocol.world, "image_size": list(protocol.world["image_size"])},
-            "routes": list(protocol.routes),
-            "trials": protocol.trials,
-            "seeds": protocol.seeds,
+            "world": protocol.world.to_dict(),
+            "scenarios_per_condition": protocol.scenarios,
+            "paper_suite": {"town": protocol.paper_town, "trials_per_route": protocol.paper_trials},
+            "seed": protocol.seed,
             "conditions": {c.name: c.description for c in protocol.conditions},
             "headline_condition": headline,
             "n_points": protocol.n_points,
-            "modes": list(MODES.values()),
+            "distributions": {name: vars(d) for name, d in DISTRIBUTIONS.items()},
         },
-        "classification": final["classification"],
-        **final["conditions"][headline],
+        "arms": {name: ARMS[name].description for name in protocol.arms},
+        "n_training_runs": len(plan["runs"]),
+        "classification": final["classification"][first_run],
+        "classification_spread": final["classification_spread"],
+        **{k: final["conditions"][headline][k] for k in ("routes", "overall", "paired")},
         "conditions": final["conditions"],
-        "checkpoints": checkpoint_results,
-        "seconds": round(time.perf_counter() - started, 1),
+        "checkpoints": checkpoints,
     }
-    tau = loaded[0].config.correction_tau
-    figures = write_figures(trials, final, final_name, tau, output / "figures")
+    tau = loaded.policy.config.correction_tau
+    figures = write_figures(results, kept[labels[-1]], protocol, tau, output / "figures")
     (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
     write_report(results, figures, output / "report.md")
     if args.output.exists():
         shutil.rmtree(args.output)
     output.rename(args.output)
-    return results
-
-
-def write_figures(trials: dict, final: dict, name: str, tau: float, directory: Path) -> dict[str, Path]:
-    """Trajectories and confidence plots per condition, the confusion matrix and a camera GIF."""
-    figures = {
-        "confusion_matrix": plot_confusion_matrix(
-            final["classification"]["confusion_matrix"], directory / "confusion_matrix.png"
-        )
-    }
-    conditions = dict.fromkeys(condition for condition, _, _ in trials)
-    for condition in conditions:
-        routes = {}
-        for (c, route, mode), value in trials.items():
-            if c == condition:
-                routes.setdefault(route, {})[mode] = value
-        figures[f"trajectories_{condition}"] = plot_trajectories(
-            routes, f"{name}, {condition}: trajectories", directory / f"trajectories_{condition}.png"
-        )
-        first = {route: modes[MODES[True]].trials[0] for route, modes in routes.items()}
-        figures[f"confidence_{condition}"] = plot_confidence(
-            first,
-            tau,
-            f"{name}, {condition}: confidence and correction case (with correction)",
-            directory / f"confidence_{condition}.png",
-        )
-        last_route = list(routes)[-1]
-        figures[f"camera_{condition}_{last_route}"] = write_camera_gif(
-            first[last_route], directory / f"camera_{condition}_{last_route}.gif"
-        )
-    return figures
+    return {"results": results, "seconds": round(time.perf_counter() - started, 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
     args, plan = parse_and_validate(build_parser(), argv, validate)
-    results = run(args, plan)
-    print(f"report: {args.output / 'report.md'}\nresults: {args.output / 'results.json'} ({results['seconds']} s)")
+    outcome = run(args, plan)
+    print(f"report: {args.output / 'report.md'}\nresults: {args.output / 'results.json'} ({outcome['seconds']} s)")
     return 0
 
 

@@ -1,21 +1,25 @@
-"""The paper's closed-loop protocol: for each checkpoint, condition and route, seeded trials with the
-correction on and off (the same seeds for both), per-trial logs and metrics, and their summaries."""
+"""The closed-loop experiment: training runs x checkpoints x conditions x arms x scenarios, paired.
 
+For each training run and checkpoint, every arm drives every condition's scenarios (the same
+scenarios, spawns and disturbances for every arm and run); each trial gives a row of metrics. The
+summaries are keyed by arm name and come with intervals (see :mod:`caril_policy.evaluation.statistics`).
+"""
+
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from lerobot.policies.factory import make_pre_post_processors
 from tqdm import tqdm
 
+from caril_policy.evaluation.arms import ARMS, LoadedPolicy, aliased
 from caril_policy.evaluation.conditions import Condition
 from caril_policy.evaluation.rollout import Trial, run_trials
 from caril_policy.evaluation.route_metrics import SHAPE_METRICS, driving_metrics, route_similarity, trim_at_goal
-from caril_policy.modeling_caril import CarilPolicy
-from caril_policy.sim import CarilDrivingEnv
+from caril_policy.evaluation.statistics import hierarchical_bootstrap, paired_departures, wilson_interval
+from caril_policy.sim import Scenario, World, route_from_spec
 
-MODES = {False: "without_correction", True: "with_correction"}
 DRIVING_METRICS = (
     "mean_abs_lateral",
     "max_abs_lateral",
@@ -27,51 +31,38 @@ DRIVING_METRICS = (
     "case3_share",
     "case4_share",
 )
-
-
-@dataclass(frozen=True)
-class RouteTrials:
-    """The trials of one (condition, route, mode) with the route they drove: its reference centre line
-    and lane width."""
-
-    trials: list[Trial]
-    reference: np.ndarray
-    lane_width: float
+# Means with intervals per arm and condition (shape metrics also over completed trials only).
+INTERVAL_METRICS = ("completion", "mean_abs_lateral", *SHAPE_METRICS)
 
 
 @dataclass(frozen=True)
 class Protocol:
-    """What to run: the test world (env keyword arguments), routes, trials per route and their seeds."""
+    """What to run: the world the policies were trained in, arms, conditions and their scenarios."""
 
-    world: dict
-    routes: tuple[str, ...]
-    trials: int
-    seed: int
+    world: World
+    arms: tuple[str, ...]
     conditions: tuple[Condition, ...]
+    scenarios: int  # per condition of a scenario distribution
+    seed: int
+    paper_town: str
+    paper_trials: int
     n_points: int
 
-    @property
-    def seeds(self) -> list[int]:
-        return [self.seed + i for i in range(self.trials)]
+    def condition_scenarios(self, condition: Condition) -> list[Scenario]:
+        return condition.scenarios(self.scenarios, self.seed, self.paper_town, self.paper_trials)
 
 
-def load_checkpoint(path: str | Path, device: str = "cpu"):
-    """A trained policy and its LeRobot processors from a ``pretrained_model`` directory or Hub repo."""
-    policy = CarilPolicy.from_pretrained(path)
-    policy.to(device)
-    preprocessor, postprocessor = make_pre_post_processors(
-        policy.config,
-        pretrained_path=str(path),
-        preprocessor_overrides={"device_processor": {"device": device}},
-    )
-    return policy, preprocessor, postprocessor
+def stream_seed(scenario: Scenario, arm: str, run: int) -> int:
+    """The seed of a trial's own random stream, from its scenario, arm and training run."""
+    words = [scenario.seed, scenario.index, zlib.crc32(scenario.suite.encode()), zlib.crc32(arm.encode()), run]
+    return int(np.random.SeedSequence(words).generate_state(1, dtype=np.uint32)[0])
 
 
-def trial_metrics(trial: Trial, reference: np.ndarray, route_length: float, n_points: int) -> dict:
+def trial_metrics(trial: Trial, n_points: int) -> dict:
     """Shape metrics of the goal-trimmed trajectory and the driving metrics of one trial."""
     steps = trial.steps
-    trajectory = trim_at_goal(trial.trajectory(), trial.progress(), route_length)
-    completed = trial.goal_reached and not trial.off_road
+    reference = trial_reference(trial)
+    trajectory = trim_at_goal(trial.trajectory(), trial.progress(), trial.route_length)
     return {
         **route_similarity(trajectory, reference, n_points),
         **driving_metrics(
@@ -79,48 +70,61 @@ def trial_metrics(trial: Trial, reference: np.ndarray, route_length: float, n_po
             steps["applied_action"].to_numpy(),
             steps["case"].to_numpy(),
             trial.off_road,
-            min(trial.final_progress / route_length, 1.0),
+            min(trial.final_progress / trial.route_length, 1.0),
         ),
-        "completed": completed,
+        "completed": trial.goal_reached and not trial.off_road,
         "steps": len(steps),
     }
 
 
-def run_checkpoint(name: str, loaded: tuple, protocol: Protocol, logs_dir: Path):
-    """All trials of one loaded checkpoint (policy, preprocessor, postprocessor): a row of metrics per
-    trial, and the trials for the figures."""
-    policy, preprocessor, postprocessor = loaded
-    rows, trials = [], {}
-    jobs = [(c, r, m) for c in protocol.conditions for r in protocol.routes for m in MODES]
-    for condition, route, correction in tqdm(jobs, desc=f"closed loop {name}", unit="batch"):
-        world = {**protocol.world, **condition.env_overrides, "route": route}
-        reference_env = CarilDrivingEnv(**world)
-        reference, length = reference_env.reference_path(), reference_env.route_length
-        batch = run_trials(
-            policy,
-            preprocessor,
-            postprocessor,
-            lambda world=world: CarilDrivingEnv(**world),
-            protocol.seeds,
-            correction,
-            record_frames_of=protocol.seed if correction else None,
+def trial_reference(trial: Trial) -> np.ndarray:
+    """The lane centre line of the trial's road, from the spawn to the goal."""
+    return route_from_spec(trial.scenario.route).centre_line
+
+
+def run_checkpoint(
+    run: tuple[int, str], checkpoint: str, loaded: LoadedPolicy, protocol: Protocol, logs_dir: Path, keep: bool
+) -> tuple[list[dict], dict]:
+    """Every arm on every condition for one loaded checkpoint of training run ``run`` (index, name): a
+    row of metrics per trial, and (``keep``) the trials per (condition, arm) for the figures."""
+    run_index, run_name = run
+    rows, kept = [], {}
+    jobs = [(c, a) for c in protocol.conditions for a in protocol.arms]
+    for condition, arm_name in tqdm(jobs, desc=f"closed loop {run_name} {checkpoint}", unit="batch"):
+        scenarios = protocol.condition_scenarios(condition)
+        seeds = [stream_seed(s, arm_name, run_index) for s in scenarios]
+        arm = ARMS[arm_name].build(loaded)
+        trials = run_trials(
+            arm, scenarios, condition.world(protocol.world), seeds, record_frames_of=0 if keep else None
         )
-        mode = MODES[correction]
-        for trial in batch:
-            log = logs_dir / name / condition.name / route / f"{mode}-seed{trial.seed}.csv"
+        for trial, seed in zip(trials, seeds, strict=True):
+            scenario = trial.scenario
+            log = logs_dir / run_name / checkpoint / condition.name / arm_name / f"{scenario.key}.csv"
             log.parent.mkdir(parents=True, exist_ok=True)
             trial.steps.to_csv(log, index=False)
-            metrics = trial_metrics(trial, reference, length, protocol.n_points)
-            final = {"final_x": trial.final_position[0], "final_y": trial.final_position[1]}
             rows.append(
-                {"checkpoint": name, "condition": condition.name, "route": route, "mode": mode, "seed": trial.seed}
-                | metrics
-                | final
+                {
+                    "run": run_name,
+                    "run_index": run_index,
+                    "checkpoint": checkpoint,
+                    "condition": condition.name,
+                    "suite": scenario.suite,
+                    "scenario": scenario.key,
+                    "route": scenario.route.name,
+                    "route_type": scenario.route_type,
+                    "lane_width": scenario.route.lane_width,
+                    "arm": arm_name,
+                    "seed": scenario.seed,
+                    "stream_seed": seed,
+                }
+                | trial_metrics(trial, protocol.n_points)
+                | {"final_x": trial.final_position[0], "final_y": trial.final_position[1]}
                 | {"final_progress": trial.final_progress, "final_lateral_offset": trial.final_lateral_offset}
                 | {"log": log.relative_to(logs_dir.parent).as_posix()}  # relative to the output directory
             )
-        trials[(condition.name, route, mode)] = RouteTrials(batch, reference, reference_env.route.lane_width)
-    return rows, trials
+        if keep:
+            kept[(condition.name, arm_name)] = trials
+    return rows, kept
 
 
 def _mean_std(values: pd.Series, prefix: str) -> dict:
@@ -145,25 +149,70 @@ def summarize(runs: pd.DataFrame) -> dict:
     return summary
 
 
-def paired_outcomes(runs: pd.DataFrame) -> dict:
-    """Per seed and route: runs the correction rescued (departure without, none with) and runs it lost."""
-    table = runs.pivot_table(index=["route", "seed"], columns="mode", values="departure", aggfunc="first")
-    without, with_ = table[MODES[False]].astype(bool), table[MODES[True]].astype(bool)
-    return {
-        "rescued": int((without & ~with_).sum()),
-        "lost": int((~without & with_).sum()),
-        "both_departed": int((without & with_).sum()),
-        "neither_departed": int((~without & ~with_).sum()),
+def arm_statistics(trials: pd.DataFrame) -> dict:
+    """One arm in one condition: the departure rate with its Wilson interval, and the means of
+    :data:`INTERVAL_METRICS` with hierarchical bootstrap intervals (runs, then scenarios)."""
+    departures, n = int(trials["departure"].sum()), len(trials)
+    result = {
+        "n_trials": n,
+        "n_training_runs": int(trials["run"].nunique()),
+        "n_scenarios": int(trials["scenario"].nunique()),
+        "departures": departures,
+        "departure_rate": departures / n if n else None,
+        "ci95": wilson_interval(departures, n),
+        "n_completed": int(trials["completed"].sum()),
     }
+    for metric in INTERVAL_METRICS:
+        result[metric] = hierarchical_bootstrap(trials, metric)
+    completed = trials.assign(**{m: trials[m].where(trials["completed"]) for m in SHAPE_METRICS})
+    for metric in SHAPE_METRICS:
+        result[f"{metric}_completed"] = hierarchical_bootstrap(completed, metric)
+    return result
 
 
-def condition_results(runs: pd.DataFrame) -> dict:
-    """``routes.<route>.<mode>.<metric>_mean|_std``, ``overall.<mode>...`` and the paired outcomes."""
+def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
+    """Arm ``a`` against arm ``b`` on the same (run, scenario) pairs: rescued / lost departures with
+    McNemar's p, and the paired Fréchet difference (a - b) with its bootstrap interval."""
+    index = ["run", "scenario"]
+    left = trials[trials["arm"] == a].set_index(index).sort_index()
+    right = trials[trials["arm"] == b].set_index(index).sort_index()
+    outcome = paired_departures(left["departure"], right["departure"].reindex(left.index))
+    difference = (left["frechet"] - right["frechet"].reindex(left.index)).rename("difference").reset_index()
+    return outcome | {"frechet_difference": hierarchical_bootstrap(difference, "difference")}
+
+
+def per_run(trials: pd.DataFrame) -> dict:
+    """``run -> arm -> {departures, n_trials, departure_rate, frechet_mean, completion_mean}``."""
+    table = {}
+    for (run, arm), group in trials.groupby(["run", "arm"], sort=True):
+        table.setdefault(run, {})[arm] = {
+            "departures": int(group["departure"].sum()),
+            "n_trials": len(group),
+            "departure_rate": float(group["departure"].mean()),
+            "frechet_mean": float(group["frechet"].mean()),
+            "completion_mean": float(group["completion"].mean()),
+        }
+    return table
+
+
+def condition_results(trials: pd.DataFrame, arms: tuple[str, ...], condition: Condition) -> dict:
+    """Everything about one condition of one checkpoint: per arm (with intervals and old-style
+    summaries per route type), every pair of arms, and every training run."""
+    by_arm = {arm: trials[trials["arm"] == arm] for arm in arms}
+    paired = {f"{a}__vs__{b}": paired_arms(trials, a, b) for i, a in enumerate(arms) for b in arms[i + 1 :]}
+    legacy = paired.get("caril__vs__regression")
     return {
+        "description": condition.description,
+        "suite": condition.suite,
+        "n_scenarios": int(trials["scenario"].nunique()),
+        "n_training_runs": int(trials["run"].nunique()),
+        "arms": {arm: arm_statistics(group) for arm, group in by_arm.items()},
         "routes": {
-            route: {mode: summarize(group[group["mode"] == mode]) for mode in MODES.values()}
-            for route, group in runs.groupby("route", sort=False)
+            route: aliased({arm: summarize(group[group["arm"] == arm]) for arm in arms})
+            for route, group in trials.groupby("route_type", sort=False)
         },
-        "overall": {mode: summarize(runs[runs["mode"] == mode]) for mode in MODES.values()},
-        "paired": paired_outcomes(runs),
+        "overall": aliased({arm: summarize(group) for arm, group in by_arm.items()}),
+        "paired": paired
+        | ({k: legacy[k] for k in ("rescued", "lost", "both_departed", "neither_departed")} if legacy else {}),
+        "runs": per_run(trials),
     }

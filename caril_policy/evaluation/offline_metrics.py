@@ -4,6 +4,7 @@ support, accuracy, macro and weighted averages), the confusion matrix and the re
 import numpy as np
 import torch
 from lerobot.datasets import LeRobotDataset
+from scipy import stats
 from sklearn.metrics import classification_report, confusion_matrix
 from tqdm import tqdm
 
@@ -45,3 +46,24 @@ def offline_metrics(predictions: dict, num_bins: int, steering_scale: float) -> 
         "regression_mae_model_units": float(error.mean()),
         "regression_mae_action_units": float(error.mean() / steering_scale),
     }
+
+
+SPREAD_METRICS = ("accuracy", "macro_f1", "regression_mae_model_units")
+
+
+def run_spread(per_run: dict[str, dict]) -> dict:
+    """Mean over training runs of accuracy, macro F1 and regression MAE, with a 95% Student-t interval
+    (``None`` for a single run), and each run's value."""
+    spread = {}
+    for metric in SPREAD_METRICS:
+        values = np.array(
+            [m["macro_avg"]["f1-score"] if metric == "macro_f1" else m[metric] for m in per_run.values()], dtype=float
+        )
+        interval = None
+        if len(values) > 1 and values.std() > 0:
+            low, high = stats.t.interval(0.95, len(values) - 1, loc=values.mean(), scale=stats.sem(values))
+            interval = [float(low), float(high)]
+        elif len(values) > 1:
+            interval = [float(values.mean())] * 2
+        spread[metric] = {"mean": float(values.mean()), "ci95": interval, "runs": values.tolist()}
+    return spread

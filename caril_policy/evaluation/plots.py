@@ -1,5 +1,6 @@
-"""Figures of the report: trajectories per route, confidence and case along a trial, the confusion matrix,
-and a GIF of the front camera with the live confidence drawn on it (the paper's Fig. 5)."""
+"""Figures of the report: departures per condition and arm, the scenarios, trajectories per road,
+confidence and case along a trial, the confusion matrix, and a GIF of the front camera with the live
+confidence drawn on it (the paper's Fig. 5). Arms get colours by their position, never by name."""
 
 from pathlib import Path
 
@@ -9,59 +10,108 @@ from matplotlib.figure import Figure
 from PIL import Image
 from sklearn.metrics import ConfusionMatrixDisplay
 
-from caril_policy.evaluation.experiment import RouteTrials
 from caril_policy.evaluation.rollout import Trial
+from caril_policy.sim import Scenario, route_from_spec
 
-MODE_STYLE = {
-    "without_correction": ("tab:red", "without correction"),
-    "with_correction": ("tab:blue", "with correction"),
-}
 CASE_COLORS = {1: "tab:green", 2: "tab:orange", 3: "tab:gray", 4: "tab:purple"}
 
 
-def plot_trajectories(routes: dict[str, dict[str, RouteTrials]], title: str, path: Path) -> Path:
-    """Per route: the reference centre line and every trial of each mode (top), and the same trials as
-    lateral offset along the route with the lane edges (bottom), where sub-metre differences show.
-    Departures are marked x."""
-    fig = Figure(figsize=(5 * len(routes), 8))
-    axes = fig.subplots(2, len(routes), squeeze=False, gridspec_kw={"height_ratios": (3, 2)})
-    for column, (route, modes) in enumerate(routes.items()):
+def arm_colors(arms: list[str]) -> dict[str, str]:
+    """A colour per arm, by its position in the experiment's list."""
+    palette = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive")
+    return {arm: palette[i % len(palette)] for i, arm in enumerate(arms)}
+
+
+def plot_trajectories(panels: dict[str, dict[str, list[Trial]]], title: str, path: Path) -> Path:
+    """Per road (panel): the reference centre line and every trial of each arm (top), and the same
+    trials as lateral offset along the route with the lane edges (bottom), where sub-metre differences
+    show. Departures are marked x."""
+    arms = list(dict.fromkeys(arm for by_arm in panels.values() for arm in by_arm))
+    colors = arm_colors(arms)
+    fig = Figure(figsize=(5 * len(panels), 8))
+    axes = fig.subplots(2, len(panels), squeeze=False, gridspec_kw={"height_ratios": (3, 2)})
+    for column, (name, by_arm) in enumerate(panels.items()):
         top, bottom = axes[0][column], axes[1][column]
-        first = next(iter(modes.values()))
-        top.plot(first.reference[:, 0], first.reference[:, 1], color="black", lw=2.5, label="reference", zorder=1)
-        edge = first.lane_width / 2
-        for side in (-edge, edge):
+        spec = next(iter(by_arm.values()))[0].scenario.route
+        reference = route_from_spec(spec).centre_line
+        top.plot(reference[:, 0], reference[:, 1], color="black", lw=2.5, label="reference", zorder=1)
+        for side in (-spec.lane_width / 2, spec.lane_width / 2):
             bottom.axhline(side, color="black", lw=1.5, ls="--")
         bottom.axhline(0, color="black", lw=0.8)
-        for mode, route_trials in modes.items():
-            color, label = MODE_STYLE[mode]
-            for i, trial in enumerate(route_trials.trials):
+        for arm, trials in by_arm.items():
+            for i, trial in enumerate(trials):
                 xy = trial.trajectory()
-                top.plot(xy[:, 0], xy[:, 1], color=color, lw=0.9, alpha=0.7, label=label if i == 0 else None)
+                top.plot(xy[:, 0], xy[:, 1], color=colors[arm], lw=0.9, alpha=0.7, label=arm if i == 0 else None)
                 progress, lateral = trial.progress(), trial.lateral_offset()
-                bottom.plot(progress, lateral, color=color, lw=0.8, alpha=0.7)
+                bottom.plot(progress, lateral, color=colors[arm], lw=0.8, alpha=0.7)
                 if trial.off_road:
-                    top.plot(*xy[-1], marker="x", color=color, ms=8, mew=2)
-                    bottom.plot(progress[-1], lateral[-1], marker="x", color=color, ms=8, mew=2)
-        top.set_title(route)
+                    top.plot(*xy[-1], marker="x", color=colors[arm], ms=8, mew=2)
+                    bottom.plot(progress[-1], lateral[-1], marker="x", color=colors[arm], ms=8, mew=2)
+        top.set_title(f"{name}: {spec.describe()}", fontsize=8)
         top.set_aspect("equal")
         top.invert_yaxis()  # highway-env's y points down the screen
         top.set_xlabel("x [m]")
         top.set_ylabel("y [m]")
         bottom.set_xlabel("progress along the route [m]")
         bottom.set_ylabel("lateral offset [m] (lane edges dashed)")
-    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8)
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="lower center", ncol=len(arms) + 1, fontsize=8)
     fig.suptitle(title)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     return _save(fig, path)
 
 
+def plot_departures(conditions: dict[str, dict], arms: list[str], path: Path) -> Path:
+    """Departure rate of every arm in every condition with its 95% Wilson interval."""
+    colors = arm_colors(arms)
+    fig = Figure(figsize=(1.6 + 1.4 * len(conditions), 4))
+    ax = fig.subplots()
+    width = 0.8 / len(arms)
+    for i, arm in enumerate(arms):
+        rates = np.array([c["arms"][arm]["departure_rate"] for c in conditions.values()])
+        intervals = np.array([c["arms"][arm]["ci95"] for c in conditions.values()])
+        x = np.arange(len(conditions)) + (i - (len(arms) - 1) / 2) * width
+        errors = np.abs(intervals.T - rates)
+        ax.bar(x, rates, width, color=colors[arm], label=arm, yerr=errors, capsize=3, error_kw={"lw": 1})
+    ax.set_xticks(np.arange(len(conditions)), list(conditions))
+    ax.set_ylabel("departure rate (95% Wilson interval)")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    ax.set_title("departures per condition and arm, all training runs and scenarios")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_scenario_grid(suites: dict[str, list[Scenario]], path: Path, per_suite: int = 8) -> Path:
+    """The first scenarios of each suite: each road's centre line from the spawn (dot) to the goal."""
+    fig = Figure(figsize=(2.2 * per_suite, 2.4 * len(suites)))
+    axes = fig.subplots(len(suites), per_suite, squeeze=False)
+    for row, (suite, scenarios) in enumerate(suites.items()):
+        for column in range(per_suite):
+            ax = axes[row][column]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if column >= len(scenarios):
+                ax.set_axis_off()
+                continue
+            scenario = scenarios[column]
+            line = route_from_spec(scenario.route).centre_line
+            ax.plot(line[:, 0], line[:, 1], color="black", lw=1.5)
+            ax.plot(*line[0], "o", color="tab:green", ms=4)
+            ax.set_aspect("equal")
+            ax.invert_yaxis()
+            ax.set_title(f"{scenario.key}\nlane {scenario.route.lane_width:g} m", fontsize=7)
+        axes[row][0].set_ylabel(suite)
+    fig.suptitle("the first scenarios of each suite (start: green dot)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_confidence(trials: dict[str, Trial], tau: float, title: str, path: Path) -> Path:
-    """Per route: confidence and entropy along one trial, the step's correction case as coloured dots, and
+    """Per panel: confidence and entropy along one trial, the step's correction case as coloured dots, and
     the lateral offset."""
     fig = Figure(figsize=(5 * len(trials), 5.5))
     axes = fig.subplots(2, len(trials), squeeze=False, sharex="col")
-    for column, (route, trial) in enumerate(trials.items()):
+    for column, (name, trial) in enumerate(trials.items()):
         steps = trial.steps
         top, bottom = axes[0][column], axes[1][column]
         top.plot(steps["step"], steps["confidence"], color="black", lw=1.2, label="confidence max p")
@@ -71,7 +121,7 @@ def plot_confidence(trials: dict[str, Trial], tau: float, title: str, path: Path
             at = steps[steps["case"] == case]
             top.scatter(at["step"], np.full(len(at), 1.04), s=6, color=color, label=f"case {case}")
         top.set_ylim(0, 1.1)
-        top.set_title(f"{route} (seed {trial.seed})")
+        top.set_title(f"{name} (seed {trial.seed})", fontsize=9)
         bottom.plot(steps["step"], steps["lateral_offset"], color="tab:blue", label="lateral offset [m]")
         bottom.plot(steps["step"], steps["regression"], color="tab:red", lw=0.8, label="regression [action]")
         bottom.plot(steps["step"], steps["applied_action"], color="tab:green", lw=0.8, label="applied [action]")

@@ -1,11 +1,13 @@
-"""The readable report (report.md) of a caril-eval run, written from its results.json content."""
+"""The readable report (report.md) of a caril-eval run, written from its results.json content.
+
+Every table is generated from the results: rows are the conditions, arms and runs the run had, and
+the words about significance come from the intervals and p-values, never typed by hand.
+"""
 
 from pathlib import Path
 
-from caril_policy.evaluation.experiment import MODES
-
-WITH, WITHOUT = MODES[True], MODES[False]
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
+ALPHA = 0.05
 
 
 def _number(value) -> str:
@@ -14,14 +16,114 @@ def _number(value) -> str:
     return f"{value:.0f}" if abs(value) >= 100 else f"{value:.2f}" if abs(value) >= 1 else f"{value:.3f}"
 
 
-def _shape_table(results: dict, statistic: str) -> list[str]:
-    header = "| route | " + " | ".join(f"{label} w/ | w/o" for label in SHAPE_LABELS.values()) + " |"
-    lines = [header, "|---" * (1 + 2 * len(SHAPE_LABELS)) + "|"]
-    rows = [*results["routes"].items(), ("**overall**", results["overall"])]
-    for route, modes in rows:
-        cells = [f"{_number(modes[m][f'{k}_{statistic}'])}" for k in SHAPE_LABELS for m in (WITH, WITHOUT)]
-        lines.append(f"| {route} | " + " | ".join(cells) + " |")
+def _interval(stat: dict | None, percent: bool = False) -> str:
+    """``mean [low, high]`` of a ``{"mean", "ci95"}`` entry."""
+    if not stat or stat.get("mean") is None:
+        return "–"
+    show = (lambda v: f"{100 * v:.0f}%") if percent else _number
+    ci = stat.get("ci95")
+    return show(stat["mean"]) + (f" [{show(ci[0])}, {show(ci[1])}]" if ci else "")
+
+
+def _rate(arm: dict) -> str:
+    low, high = arm["ci95"]
+    share = f"{100 * arm['departure_rate']:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
+    return f"{arm['departures']}/{arm['n_trials']} ({share})"
+
+
+def departures_table(conditions: dict, arms: list[str]) -> list[str]:
+    lines = ["| condition | scenarios × runs | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
+    for name, condition in conditions.items():
+        cells = [_rate(condition["arms"][arm]) for arm in arms]
+        lines.append(
+            f"| {name} | {condition['n_scenarios']} × {condition['n_training_runs']} | " + " | ".join(cells) + " |"
+        )
     return lines
+
+
+def _pairs(conditions: dict):
+    for name, condition in conditions.items():
+        for key, pair in condition["paired"].items():
+            if "__vs__" in key:
+                yield name, *key.split("__vs__"), pair
+
+
+def paired_table(conditions: dict) -> list[str]:
+    lines = [
+        "| condition | a vs b | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p | Fréchet a − b [m] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, a, b, pair in _pairs(conditions):
+        lines.append(
+            f"| {name} | {a} vs {b} | {pair['n_pairs']} | {pair['rescued']} | {pair['lost']} | "
+            f"{pair['mcnemar_p']:.3g} | {_interval(pair['frechet_difference'])} |"
+        )
+    return lines
+
+
+def findings(conditions: dict) -> list[str]:
+    """One sentence per pair of arms and condition, saying what is and is not significant at 0.05."""
+    lines = []
+    for name, a, b, pair in _pairs(conditions):
+        rate_a, rate_b = conditions[name]["arms"][a], conditions[name]["arms"][b]
+        discordant = pair["rescued"] + pair["lost"]
+        if discordant == 0:
+            verdict = "no pair differs in departures, so there is nothing to test"
+        elif pair["mcnemar_p"] < ALPHA:
+            better = a if pair["rescued"] > pair["lost"] else b
+            verdict = (
+                f"the difference is significant at {ALPHA} (McNemar p = {pair['mcnemar_p']:.3g}): {better} departs less"
+            )
+        else:
+            verdict = f"the difference is not significant at {ALPHA} (McNemar p = {pair['mcnemar_p']:.3g})"
+        shape = pair["frechet_difference"]
+        if shape["ci95"] is None:
+            fréchet = ""
+        elif shape["ci95"][0] > 0 or shape["ci95"][1] < 0:
+            fréchet = f"; the paired Fréchet difference {_interval(shape)} m excludes 0"
+        else:
+            fréchet = f"; the paired Fréchet difference {_interval(shape)} m includes 0 (no measurable difference)"
+        lines.append(
+            f"- **{name}, {a} vs {b}**: departures {_rate(rate_a)} vs {_rate(rate_b)}; {a} rescued "
+            f"{pair['rescued']} and lost {pair['lost']} of {pair['n_pairs']} paired trials; {verdict}{fréchet}."
+        )
+    return lines
+
+
+def shape_table(conditions: dict, arms: list[str]) -> list[str]:
+    lines = [
+        "| condition | arm | completion | mean abs lateral [m] | Fréchet all [m] | Fréchet completed [m] |"
+        " DTW all [m] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, condition in conditions.items():
+        for arm in arms:
+            s = condition["arms"][arm]
+            lines.append(
+                f"| {name} | {arm} | {_interval(s['completion'])} | {_interval(s['mean_abs_lateral'])} | "
+                f"{_interval(s['frechet'])} | {_interval(s['frechet_completed'])} | {_interval(s['dtw'])} |"
+            )
+    return lines
+
+
+def runs_table(conditions: dict, arms: list[str]) -> list[str]:
+    lines = [
+        "| condition | run | " + " | ".join(f"{arm} departures" for arm in arms) + " |",
+        "|---|---|" + "---|" * len(arms),
+    ]
+    for name, condition in conditions.items():
+        for run, by_arm in condition["runs"].items():
+            cells = [f"{by_arm[arm]['departures']}/{by_arm[arm]['n_trials']}" for arm in arms]
+            lines.append(f"| {name} | {run} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def spread_line(spread: dict) -> str:
+    return (
+        f"Over the training runs: accuracy {_interval(spread['accuracy'])}, macro F1 {_interval(spread['macro_f1'])}, "
+        f"regression MAE {_interval(spread['regression_mae_model_units'])} (model units); "
+        "mean with a 95% Student-t interval over runs."
+    )
 
 
 def _classification(classification: dict) -> list[str]:
@@ -45,104 +147,106 @@ def _classification(classification: dict) -> list[str]:
     return lines
 
 
-def _driving_table(checkpoints: dict) -> list[str]:
-    lines = [
-        "| checkpoint | condition | mode | departures | completed | completion | mean abs lateral [m] |"
-        " Fréchet all / completed [m] | case 1 / 2 / 3 / 4 share | rescued / lost |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name, checkpoint in checkpoints.items():
-        for condition, results in checkpoint["conditions"].items():
-            paired = results["paired"]
-            for mode in (WITHOUT, WITH):
-                s = results["overall"][mode]
-                cases = " / ".join(f"{s[f'case{c}_share_mean']:.2f}" for c in (1, 2, 3, 4))
-                pairs = f"{paired['rescued']} / {paired['lost']}" if mode == WITH else ""
-                lines.append(
-                    f"| {name} | {condition} | {mode.replace('_', ' ')} | {s['departures']}/{s['n_runs']} |"
-                    f" {s['n_completed']} | {s['completion_mean']:.3f} | {s['mean_abs_lateral_mean']:.3f} |"
-                    f" {_number(s['frechet_mean'])} / {_number(s['frechet_completed_mean'])} | {cases} | {pairs} |"
-                )
+def paper_tables(condition: dict, arms: list[str]) -> list[str]:
+    """Tables IV-VI: route similarity per route type and arm, means (std) over every trial."""
+    header = "| route | arm | " + " | ".join(SHAPE_LABELS.values()) + " | departures |"
+    lines = [header, "|---|---|" + "---|" * (len(SHAPE_LABELS) + 1)]
+    rows = [*condition["routes"].items(), ("**overall**", condition["overall"])]
+    for route, by_arm in rows:
+        for arm in arms:
+            s = by_arm[arm]
+            cells = [f"{_number(s[f'{k}_mean'])} ({_number(s[f'{k}_std'])})" for k in SHAPE_LABELS]
+            lines.append(f"| {route} | {arm} | " + " | ".join(cells) + f" | {s['departures']}/{s['n_runs']} |")
     return lines
 
 
-def _findings(checkpoints: dict) -> list[str]:
-    """Plain statements read off the numbers, whatever they show."""
-    lines = []
-    for name, checkpoint in checkpoints.items():
-        for condition, results in checkpoint["conditions"].items():
-            with_, without = results["overall"][WITH], results["overall"][WITHOUT]
-            paired = results["paired"]
-            verdict = (
-                "helped"
-                if paired["rescued"] > paired["lost"]
-                else "hurt"
-                if paired["rescued"] < paired["lost"]
-                else "made no difference to departures"
-            )
-            lines.append(
-                f"- **{name}, {condition}**: departures {without['departures']} → {with_['departures']} of "
-                f"{with_['n_runs']} (rescued {paired['rescued']}, lost {paired['lost']}): the correction {verdict}. "
-                f"Mean Fréchet {_number(without['frechet_mean'])} → {_number(with_['frechet_mean'])} m over all runs, "
-                f"{_number(without['frechet_completed_mean'])} → {_number(with_['frechet_completed_mean'])} m over "
-                f"completed runs. Steps in case 2 (the class bin overrides the regression): "
-                f"{with_['case2_share_mean']:.1%}; in case 4 (zero-mean jitter around the regression): "
-                f"{with_['case4_share_mean']:.1%}."
-            )
+def distributions_table(distributions: dict) -> list[str]:
+    lines = [
+        "| suite | lane width [m] | turns | radius [m] | arc [deg] | straights [m] | meaning |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, d in distributions.items():
+        cells = [f"{lo:g}-{hi:g}" for lo, hi in (d["lane_width"], d["turns"], d["radius"], d["degrees"], d["straight"])]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {d['description']} |")
     return lines
 
 
 def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
-    """Markdown report: setup, Table III, Tables IV-VI for the final checkpoint, all conditions, findings."""
-    setup = results["setup"]
-    final = setup["final_checkpoint"]
+    """Markdown report: setup, findings, departures, paired tests, runs, shapes, Tables III-VI, figures."""
+    setup, arms = results["setup"], list(results["arms"])
+    conditions = results["conditions"]
+    final, headline = setup["final_checkpoint"], setup["headline_condition"]
     rel = {key: figure.relative_to(path.parent).as_posix() for key, figure in figures.items()}
+    world = setup["world"]
     lines = [
         "# CARIL closed-loop evaluation",
         "",
-        f"Checkpoints: {', '.join(f'`{n}` ({p})' for n, p in setup['checkpoints'].items())}; the final one is "
-        f"`{final}`. Test world: {setup['world']['town']}, routes {', '.join(setup['routes'])}, "
-        f"{setup['trials']} trials per route (seeds {setup['seeds'][0]}-{setup['seeds'][-1]}, spawn offset up to "
-        f"{setup['world']['initial_offset']} m), each with and without correction on the same seeds. Conditions: "
-        + "; ".join(f"**{n}**: {d}" for n, d in setup["conditions"].items())
-        + ".",
+        f"{setup['n_training_runs']} training run(s) ({', '.join(setup['runs'])}), checkpoint(s) "
+        f"{', '.join(setup['checkpoints'])} (`{final}` is reported unless named). World: {world['camera']} camera "
+        f"{world['image_size'][0]}x{world['image_size'][1]}, {world['speed']:g} m/s, spawn offset up to "
+        f"{world['initial_offset']:g} m. Arms: " + "; ".join(f"**{n}**: {d}" for n, d in results["arms"].items()) + ". "
+        "Conditions: " + "; ".join(f"**{n}**: {d}" for n, d in setup["conditions"].items()) + ". "
+        f"Each condition draws {setup['scenarios_per_condition']} independent scenarios from its suite (the paper "
+        f"suite: {setup['paper_suite']['trials_per_route']} trials per route of {setup['paper_suite']['town']}); "
+        "every arm and run drives the same scenarios with the same spawn and disturbance.",
         "",
-        "Route similarity compares the trajectory (cut where it crosses the goal) with the lane centre line from "
-        f"the spawn point to the goal, both resampled by arc length to {setup['n_points']} points, so DTW is a sum "
-        f"over {setup['n_points']} matched points. Std is the population std over trials. Runs that leave the lane "
-        "end early and are compared, partial, with the whole reference; the *completed* columns keep only runs "
-        "that reached the goal on the lane. A random spawn offset makes the start dominate Fréchet for "
-        "good drivers (it is at least the offset).",
+        "Statistics: departure rates with 95% Wilson intervals; means with 95% bootstrap intervals that resample "
+        "training runs, then scenarios; arms compared on the same (run, scenario) pairs with an exact McNemar test "
+        "on the discordant departures and a bootstrap interval of the paired Fréchet difference. Pairs within a run "
+        "share a model, so the tests treat them as independent; the per-run table shows the spread between runs.",
         "",
         "## What the numbers say",
         "",
-        *_findings(results["checkpoints"]),
+        *findings(conditions),
         "",
-        f"## Classification head on the test split, checkpoint `{final}` (paper Table III)",
+        "## Departures per condition and arm",
+        "",
+        *departures_table(conditions, arms),
+        "",
+        f"![departures]({rel['departures']})",
+        "",
+        "## Paired comparisons",
+        "",
+        *paired_table(conditions),
+        "",
+        "## Per training run",
+        "",
+        *runs_table(conditions, arms),
+        "",
+        "## Completion, tracking and route similarity with intervals",
+        "",
+        "Runs that leave the lane end early and are compared, partial, with the whole reference; the *completed* "
+        "column keeps only runs that reached the goal on the lane. The random spawn offset makes the start "
+        "dominate Fréchet for good drivers (it is at least the offset).",
+        "",
+        *shape_table(conditions, arms),
+        "",
+        f"## Classification head on the test split, `{final}` of {next(iter(setup['runs']))} (paper Table III)",
         "",
         *_classification(results["classification"]),
         "",
+        spread_line(results["classification_spread"]),
+        "",
         f"![confusion matrix]({rel['confusion_matrix']})",
         "",
-        f"## Route similarity, nominal condition, checkpoint `{final}` (paper Tables IV-VI)",
+        f"## Route similarity, condition `{headline}` (paper Tables IV-VI)",
         "",
-        "Means:",
+        f"Means (population std) over all trials and runs; curves resampled by arc length to {setup['n_points']} "
+        "points, so DTW is a sum over that many matched points.",
         "",
-        *_shape_table(results, "mean"),
+        *paper_tables(conditions[headline], arms),
         "",
-        "Standard deviations:",
+        "## Scenarios",
         "",
-        *_shape_table(results, "std"),
+        *distributions_table(setup["distributions"]),
         "",
-        "## Driving in every condition",
+        f"![scenarios]({rel['scenarios']})",
         "",
-        *_driving_table(results["checkpoints"]),
-        "",
-        "## Figures",
+        "## Figures (first training run)",
         "",
     ]
     for key, link in rel.items():
-        if key != "confusion_matrix":
+        if key not in ("confusion_matrix", "departures", "scenarios"):
             lines += [f"![{key}]({link})", ""]
     lines += ["All numbers: `results.json`; one row per trial: `trials.csv`; per-step logs: `trials/`.", ""]
     path.write_text("\n".join(lines))

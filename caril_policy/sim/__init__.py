@@ -11,13 +11,16 @@ from caril_policy.sim.driving_env import ENV_ID, CarilDrivingEnv
 from caril_policy.sim.expert import MAX_STEERING_ANGLE, OrnsteinUhlenbeckNoise, expert_steering
 from caril_policy.sim.lerobot_env import CarilDrivingEnvConfig
 from caril_policy.sim.raster import PALETTES, road_raster
-from caril_policy.sim.roads import ROUTE_NAMES, TOWNS, Route, RoutePoint, build_route
+from caril_policy.sim.roads import ROUTE_NAMES, TOWNS, Route, RoutePoint, RouteSpec, build_route, route_from_spec
+from caril_policy.sim.scenarios import DISTRIBUTIONS, Scenario, draw_scenario, draw_scenarios, paper_scenarios
+from caril_policy.sim.world import World
 
 if ENV_ID not in registry:
     register(id=ENV_ID, entry_point="caril_policy.sim.driving_env:CarilDrivingEnv")
 
 __all__ = [
     "CAMERAS",
+    "DISTRIBUTIONS",
     "ENV_ID",
     "MAX_STEERING_ANGLE",
     "PALETTES",
@@ -30,8 +33,15 @@ __all__ = [
     "OrnsteinUhlenbeckNoise",
     "Route",
     "RoutePoint",
+    "RouteSpec",
+    "Scenario",
+    "World",
     "build_route",
+    "draw_scenario",
+    "draw_scenarios",
     "expert_steering",
     "make_camera",
+    "paper_scenarios",
     "road_raster",
+    "route_from_spec",
 ]

@@ -18,6 +18,7 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 from caril_policy.sim.raster import RoadRaster, road_raster
+from caril_policy.sim.roads import RouteSpec
 
 CAMERAS = ("front", "bev")
 
@@ -141,14 +142,12 @@ def front_raster_resolution(image_size: tuple[int, int]) -> float:
     return float(min(16, max(6, round(image_size[1] / 10))))
 
 
-def make_camera(
-    kind: str, town: str, route: str, palette: str, image_size: tuple[int, int]
-) -> FrontCamera | BirdEyeCamera:
-    """A camera of ``kind`` ("front" or "bev") over the cached raster of the route's road."""
+def make_camera(kind: str, spec: RouteSpec, palette: str, image_size: tuple[int, int]) -> FrontCamera | BirdEyeCamera:
+    """A camera of ``kind`` ("front" or "bev") over the cached raster of the road of route ``spec``."""
     if kind == "front":
-        return FrontCamera(road_raster(town, route, palette, front_raster_resolution(image_size)), image_size)
+        return FrontCamera(road_raster(spec, palette, front_raster_resolution(image_size)), image_size)
     if kind == "bev":
         # twice the image's own scale, so the bilinear warp never skips a marking
         resolution = 2 * image_size[1] / BirdEyeCamera.SPAN
-        return BirdEyeCamera(road_raster(town, route, palette, resolution), image_size)
+        return BirdEyeCamera(road_raster(spec, palette, resolution), image_size)
     raise ValueError(f"unknown camera {kind!r}; valid choices: {', '.join(CAMERAS)}")

@@ -25,7 +25,6 @@ bird's-eye view with the car, for videos.
 """
 
 import math
-from numbers import Integral, Real
 from typing import ClassVar
 
 import cv2
@@ -36,22 +35,15 @@ from highway_env.road.road import Road
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
-from caril_policy.sim.camera import CAMERAS, BirdEyeCamera, FrontCamera, make_camera
+from caril_policy.sim.camera import BirdEyeCamera, FrontCamera, make_camera
 from caril_policy.sim.expert import OrnsteinUhlenbeckNoise, expert_steering
-from caril_policy.sim.raster import check_palette
-from caril_policy.sim.roads import Route, build_route, check_town_and_route
+from caril_policy.sim.roads import Route, RouteSpec, route_from_spec, town_route
+from caril_policy.sim.world import World
 
 ENV_ID = "caril/Driving-v0"
 SIMULATION_FREQUENCY = 20  # [Hz]
-# The world's defaults, shared by the env, its LeRobot config, caril-collect and caril-eval.
-DEFAULT_SPEED = 8.0  # [m/s]
-DEFAULT_POLICY_FREQUENCY = 10  # [Hz], also the dataset fps
-DEFAULT_INITIAL_OFFSET = 0.5  # [m]
-# Steering angle for action +-1: what caril-collect's automatic choice gives for its default noise.
-DEFAULT_STEERING_RANGE = math.radians(30)
 RENDER_SIZE = (240, 240)  # each half of render()'s frame
 MAX_STEPS_SLACK = 1.5  # default max_steps: this times the steps the route takes at full speed, plus 20
-IMAGE_SIDES = (16, 1024)
 
 
 class RouteVehicle(Vehicle):
@@ -81,100 +73,51 @@ def default_max_steps(route_length: float, speed: float, policy_frequency: int) 
     return math.ceil(MAX_STEPS_SLACK * route_length * policy_frequency / speed) + 20
 
 
-def _check_image_size(image_size) -> tuple[int, int]:
-    low, high = IMAGE_SIDES
-    try:
-        size = tuple(int(v) for v in image_size)
-        valid = len(size) == 2 and all(low <= v <= high and v == w for v, w in zip(size, image_size, strict=True))
-    except (TypeError, ValueError):
-        valid = False
-    if not valid:
-        raise ValueError(f"image_size must be (height, width), two integers from {low} to {high}; got {image_size!r}")
-    return size
-
-
-def _check_positive(**values) -> None:
-    for name, value in values.items():
-        if not (isinstance(value, Real) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a positive number, got {value!r}")
-
-
-def _check_non_negative(**values) -> None:
-    for name, value in values.items():
-        if not (isinstance(value, Real) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-
-
 class CarilDrivingEnv(gym.Env):
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
         self,
         town: str = "town_a",
-        route: str = "two_turn",
-        image_size: tuple[int, int] = (160, 160),
-        camera: str = "front",
-        palette: str = "default",
-        speed: float = DEFAULT_SPEED,
-        policy_frequency: int = DEFAULT_POLICY_FREQUENCY,
-        steering_range: float = DEFAULT_STEERING_RANGE,
-        lane_margin: float = 0.0,
-        max_steps: int | None = None,
-        initial_offset: float = DEFAULT_INITIAL_OFFSET,
-        initial_heading: float = 0.0,
-        disturbance_sigma: float = 0.0,
-        disturbance_theta: float = 0.15,
+        route: str | RouteSpec = "two_turn",
+        world: World | None = None,
         render_mode: str | None = None,
+        **settings,
     ):
-        check_town_and_route(town, route)
-        image_size = _check_image_size(image_size)
-        if camera not in CAMERAS:
-            raise ValueError(f"unknown camera {camera!r}; valid choices: {', '.join(CAMERAS)}")
-        check_palette(palette)
-        _check_positive(speed=speed, steering_range=steering_range)
-        if speed > Vehicle.MAX_SPEED:
-            raise ValueError(f"speed must be at most {Vehicle.MAX_SPEED} m/s, got {speed!r}")
-        if not (isinstance(policy_frequency, Integral) and policy_frequency >= 1):
-            raise ValueError(f"policy_frequency must be a positive integer, got {policy_frequency!r}")
-        if steering_range > math.pi / 2:
-            raise ValueError(f"steering_range must be at most pi/2, got {steering_range!r}")
-        _check_non_negative(
-            lane_margin=lane_margin,
-            initial_offset=initial_offset,
-            initial_heading=initial_heading,
-            disturbance_sigma=disturbance_sigma,
-            disturbance_theta=disturbance_theta,
-        )
-        if max_steps is not None and not (isinstance(max_steps, Integral) and max_steps >= 1):
-            raise ValueError(f"max_steps must be None or a positive integer, got {max_steps!r}")
+        """``route``: a route name of ``town``, or a :class:`RouteSpec` (a scenario's road; ``town`` is
+        then ignored). ``world`` (default ``World()``) with ``settings`` (field names of
+        :class:`World`) replaced."""
+        spec = route if isinstance(route, RouteSpec) else town_route(town, route)
+        world = (world or World()).replace(**settings)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"unknown render_mode {render_mode!r}; valid choices: None, rgb_array")
 
         cv2.setNumThreads(1)  # threads buy nothing for these small warps and oversubscribe parallel workers
-        self.town, self.route_name, self.palette, self.camera_name = town, route, palette, camera
-        self.image_size = image_size
-        self.speed = float(speed)
-        self.policy_frequency = int(policy_frequency)
-        self.steering_range = float(steering_range)
-        self.lane_margin = float(lane_margin)
-        self.initial_offset = float(initial_offset)
-        self.initial_heading = float(initial_heading)
-        self.disturbance_sigma = float(disturbance_sigma)
-        self.disturbance_theta = float(disturbance_theta)
+        self.world = world
+        self.town, self.route_name, self.palette, self.camera_name = spec.town, spec.name, world.palette, world.camera
+        self.image_size = world.image_size
+        self.speed = float(world.speed)
+        self.policy_frequency = int(world.policy_frequency)
+        self.steering_range = float(world.steering_range)
+        self.lane_margin = float(world.lane_margin)
+        self.initial_offset = float(world.initial_offset)
+        self.initial_heading = float(world.initial_heading)
+        self.disturbance_sigma = float(world.disturbance_sigma)
+        self.disturbance_theta = float(world.disturbance_theta)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": self.policy_frequency}
 
-        self.route = build_route(town, route)
-        self._substeps = max(1, round(SIMULATION_FREQUENCY / policy_frequency))
-        self._dt = 1.0 / (policy_frequency * self._substeps)
-        self.max_steps = int(max_steps or default_max_steps(self.route.length, self.speed, self.policy_frequency))
-        self.camera = make_camera(camera, town, route, palette, image_size)
+        self.route = route_from_spec(spec)
+        self._substeps = max(1, round(SIMULATION_FREQUENCY / self.policy_frequency))
+        self._dt = 1.0 / (self.policy_frequency * self._substeps)
+        self.max_steps = int(world.max_steps or default_max_steps(self.route.length, self.speed, self.policy_frequency))
+        self.camera = make_camera(world.camera, spec, world.palette, world.image_size)
         self._video_cameras: tuple[FrontCamera, BirdEyeCamera] | None = None
         self.road = Road(network=self.route.network)
 
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-        image_space = spaces.Box(0, 255, (*image_size, 3), np.uint8)
-        self.observation_space = spaces.Dict({"pixels": spaces.Dict({camera: image_space})})
+        image_space = spaces.Box(0, 255, (*world.image_size, 3), np.uint8)
+        self.observation_space = spaces.Dict({"pixels": spaces.Dict({world.camera: image_space})})
         self.vehicle: RouteVehicle | None = None
         self.disturbance: OrnsteinUhlenbeckNoise | None = None
         self._steps = 0
@@ -213,8 +156,8 @@ class CarilDrivingEnv(gym.Env):
             return None
         if self._video_cameras is None:
             self._video_cameras = (
-                make_camera("front", self.town, self.route_name, self.palette, RENDER_SIZE),
-                make_camera("bev", self.town, self.route_name, self.palette, RENDER_SIZE),
+                make_camera("front", self.route.spec, self.palette, RENDER_SIZE),
+                make_camera("bev", self.route.spec, self.palette, RENDER_SIZE),
             )
         position, heading = self.vehicle.position, self.vehicle.heading
         return np.concatenate([camera.render(position, heading) for camera in self._video_cameras], axis=1)

@@ -5,7 +5,8 @@ during ``lerobot-train``) drives the policy in :class:`~caril_policy.sim.driving
 the camera frame reaches the policy as ``observation.images.<camera>``, success is reaching the goal
 without leaving the lane (``info["is_success"]``), and episode ``i`` is reset with seed ``--seed + i``
 (spawn offset and disturbance drawn from it). The image size, camera, steering range and speed must
-match the data the policy was trained on (the defaults match ``caril-collect``'s defaults).
+match the data the policy was trained on (the defaults are :class:`~caril_policy.sim.world.World`'s, as
+in ``caril-collect``).
 """
 
 from dataclasses import dataclass
@@ -14,49 +15,64 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES
 
-from caril_policy.sim.driving_env import (
-    DEFAULT_INITIAL_OFFSET,
-    DEFAULT_POLICY_FREQUENCY,
-    DEFAULT_SPEED,
-    DEFAULT_STEERING_RANGE,
-    ENV_ID,
-    default_max_steps,
-)
+from caril_policy.sim.driving_env import ENV_ID, default_max_steps
 from caril_policy.sim.roads import build_route, check_town_and_route
+from caril_policy.sim.world import World
 
 ENV_TYPE = "caril_driving"
+_DEFAULT = World()
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
 class CarilDrivingEnvConfig(EnvConfig):
-    """``task`` is the route (straight, one_turn, two_turn, mixed); the other fields are the env's
-    keyword arguments (see :class:`~caril_policy.sim.driving_env.CarilDrivingEnv`)."""
+    """``task`` is the route (straight, one_turn, two_turn, mixed) of ``town``; the other fields are
+    those of :class:`~caril_policy.sim.world.World` (``fps`` is its ``policy_frequency``, the image size
+    is split in two), with the same defaults."""
 
     task: str | None = "two_turn"
     town: str = "town_b"
-    fps: int = DEFAULT_POLICY_FREQUENCY
-    image_height: int = 160
-    image_width: int = 160
-    camera: str = "front"
-    palette: str = "default"
-    speed: float = DEFAULT_SPEED
-    steering_range: float = DEFAULT_STEERING_RANGE
-    lane_margin: float = 0.0
-    initial_offset: float = DEFAULT_INITIAL_OFFSET
-    initial_heading: float = 0.0
-    disturbance_sigma: float = 0.0
-    disturbance_theta: float = 0.15
+    fps: int = _DEFAULT.policy_frequency
+    image_height: int = _DEFAULT.image_size[0]
+    image_width: int = _DEFAULT.image_size[1]
+    camera: str = _DEFAULT.camera
+    palette: str = _DEFAULT.palette
+    speed: float = _DEFAULT.speed
+    steering_range: float = _DEFAULT.steering_range
+    lane_margin: float = _DEFAULT.lane_margin
+    initial_offset: float = _DEFAULT.initial_offset
+    initial_heading: float = _DEFAULT.initial_heading
+    disturbance_sigma: float = _DEFAULT.disturbance_sigma
+    disturbance_theta: float = _DEFAULT.disturbance_theta
     episode_length: int | None = None
 
     def __post_init__(self) -> None:
         check_town_and_route(self.town, self.task)
-        pixels = f"pixels/{self.camera}"
+        world = self.world  # validates every setting
+        pixels = f"pixels/{world.camera}"
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(1,)),
-            pixels: PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_height, self.image_width, 3)),
+            pixels: PolicyFeature(type=FeatureType.VISUAL, shape=(*world.image_size, 3)),
         }
-        self.features_map = {ACTION: ACTION, pixels: f"{OBS_IMAGES}.{self.camera}"}
+        self.features_map = {ACTION: ACTION, pixels: f"{OBS_IMAGES}.{world.camera}"}
+
+    @property
+    def world(self) -> World:
+        steps = self.episode_length or default_max_steps(build_route(self.town, self.task).length, self.speed, self.fps)
+        return World(
+            image_size=(self.image_height, self.image_width),
+            camera=self.camera,
+            palette=self.palette,
+            speed=self.speed,
+            policy_frequency=self.fps,
+            steering_range=self.steering_range,
+            lane_margin=self.lane_margin,
+            initial_offset=self.initial_offset,
+            initial_heading=self.initial_heading,
+            disturbance_sigma=self.disturbance_sigma,
+            disturbance_theta=self.disturbance_theta,
+            max_steps=steps,
+        )
 
     @property
     def gym_id(self) -> str:
@@ -64,22 +80,11 @@ class CarilDrivingEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        steps = self.episode_length or default_max_steps(build_route(self.town, self.task).length, self.speed, self.fps)
+        world = self.world
         return {
             "town": self.town,
             "route": self.task,
-            "image_size": (self.image_height, self.image_width),
-            "camera": self.camera,
-            "palette": self.palette,
-            "speed": self.speed,
-            "policy_frequency": self.fps,
-            "steering_range": self.steering_range,
-            "lane_margin": self.lane_margin,
-            "initial_offset": self.initial_offset,
-            "initial_heading": self.initial_heading,
-            "disturbance_sigma": self.disturbance_sigma,
-            "disturbance_theta": self.disturbance_theta,
-            "max_steps": steps,
-            "max_episode_steps": steps,
+            "world": world,
+            "max_episode_steps": world.max_steps,
             "render_mode": "rgb_array",
         }

@@ -4,7 +4,7 @@ The road is the route lane plus its left neighbour on asphalt that runs ``SHOULD
 outer edge lines. Every side of every lane is drawn from its highway-env ``LineType``: ``CONTINUOUS``
 (and ``CONTINUOUS_LINE``) as a solid line, ``STRIPED`` as dashes of ``DASH_LENGTH`` every
 ``DASH_PERIOD`` metres, phased along the route so they run on across lane joints. Cameras warp the
-raster with cv2 every step; drawing happens once per process and (town, route, palette, resolution).
+raster with cv2 every step; drawing happens once per process and (route spec, palette, resolution) while cached.
 """
 
 import functools
@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from highway_env.road.lane import AbstractLane, LineType
 
-from caril_policy.sim.roads import Route, build_route
+from caril_policy.sim.roads import Route, RouteSpec, route_from_spec
 
 RGB = tuple[int, int, int]
 
@@ -143,14 +143,14 @@ def _raster_frame(points: np.ndarray, pixels_per_metre: float) -> tuple[np.ndarr
 
 
 @functools.lru_cache(maxsize=8)
-def road_raster(town: str, route: str, palette: str, pixels_per_metre: float) -> RoadRaster:
-    """The road of ``route`` in ``town`` drawn top-down at ``pixels_per_metre`` (cached, read-only).
+def road_raster(spec: RouteSpec, palette: str, pixels_per_metre: float) -> RoadRaster:
+    """The road of the route ``spec`` drawn top-down at ``pixels_per_metre`` (cached, read-only).
 
     Markings are at least one pixel wide, so they stay visible at coarse resolutions.
     """
     check_palette(palette)
     colors = PALETTES[palette]
-    road = build_route(town, route)
+    road = route_from_spec(spec)
     asphalt, markings = _road_polygons(road, max(MARKING_WIDTH, 1.0 / pixels_per_metre))
     to_pixel, (rows, cols) = _raster_frame(np.concatenate(asphalt), pixels_per_metre)
     image = np.empty((rows, cols, 3), np.uint8)

@@ -93,6 +93,38 @@ class Town:
     routes: dict[str, tuple[Segment, ...]]
 
 
+@dataclass(frozen=True)
+class RouteSpec:
+    """What a road is made of: a name, the lane width and the segments after the spawn (hashable, so
+    built routes and rasters are cached per spec). ``town`` names where it comes from: a town, or a
+    scenario distribution (see :mod:`caril_policy.sim.scenarios`)."""
+
+    town: str
+    name: str
+    lane_width: float
+    segments: tuple[Segment, ...]
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lane_width) and self.lane_width > 0):
+            raise ValueError(f"lane_width must be a positive number, got {self.lane_width!r}")
+        if not self.segments:
+            raise ValueError("a route needs at least one segment")
+        for segment in self.segments:
+            if isinstance(segment, Straight):
+                valid = segment.length > 0
+            else:
+                valid = segment.direction in ("left", "right") and segment.radius > 0 and 0 < segment.degrees < 360
+            if not valid:
+                raise ValueError(f"invalid segment {segment!r}")
+
+    def describe(self) -> str:
+        """The segments as text: ``S40 L(35, 90) S40`` (S = straight [m], L / R = turn (radius [m], deg))."""
+        return " ".join(
+            f"S{s.length:g}" if isinstance(s, Straight) else f"{s.direction[0].upper()}({s.radius:g}, {s.degrees:g})"
+            for s in self.segments
+        )
+
+
 ROUTE_NAMES = ("straight", "one_turn", "two_turn", "mixed")
 
 TOWNS: dict[str, Town] = {
@@ -151,6 +183,7 @@ CENTRE_LINE_SPACING = 0.5  # [m]
 class Route:
     """A lane sequence through a road network; progress is 0 at the spawn and ``length`` at the goal."""
 
+    spec: RouteSpec
     town: str
     name: str
     lane_width: float
@@ -234,13 +267,22 @@ def check_town_and_route(town: str, route: str) -> None:
     _check_choice("route", route, ROUTE_NAMES)
 
 
-@functools.cache
+def town_route(town: str = "town_a", route: str = "two_turn") -> RouteSpec:
+    """The spec of the route ``route`` of ``town``."""
+    check_town_and_route(town, route)
+    return RouteSpec(town, route, TOWNS[town].lane_width, TOWNS[town].routes[route])
+
+
 def build_route(town: str = "town_a", route: str = "two_turn") -> Route:
     """The route ``route`` of ``town`` (built once per process; treat it as read-only)."""
-    check_town_and_route(town, route)
-    spec = TOWNS[town]
+    return route_from_spec(town_route(town, route))
+
+
+@functools.lru_cache(maxsize=64)
+def route_from_spec(spec: RouteSpec) -> Route:
+    """The road of ``spec`` (built once per process and spec while in the cache; treat it as read-only)."""
     width = spec.lane_width
-    segments = (Straight(LEAD_IN), *spec.routes[route], Straight(RUN_OUT))
+    segments = (Straight(LEAD_IN), *spec.segments, Straight(RUN_OUT))
     network = RoadNetwork()
     position = np.array(SPAWN_POSITION) - LEAD_IN * np.array([math.cos(SPAWN_HEADING), math.sin(SPAWN_HEADING)])
     heading = SPAWN_HEADING
@@ -260,8 +302,9 @@ def build_route(town: str = "town_a", route: str = "two_turn") -> Route:
         position = lane.position(lane.length, 0.0)
         heading = lane.heading_at(lane.length)
     return Route(
-        town=town,
-        name=route,
+        spec=spec,
+        town=spec.town,
+        name=spec.name,
         lane_width=width,
         network=network,
         lane_indices=tuple(indices),

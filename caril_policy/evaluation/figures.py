@@ -1,0 +1,54 @@
+"""The figures of a caril-eval run, from its results and the first training run's kept trials."""
+
+from pathlib import Path
+
+from caril_policy.evaluation.experiment import Protocol
+from caril_policy.evaluation.plots import (
+    plot_confidence,
+    plot_confusion_matrix,
+    plot_departures,
+    plot_scenario_grid,
+    plot_trajectories,
+    write_camera_gif,
+)
+from caril_policy.evaluation.rollout import Trial
+
+TRAJECTORY_PANELS = 3  # roads per condition in the trajectory figure
+
+
+def write_figures(
+    results: dict, trials: dict[tuple[str, str], list[Trial]], protocol: Protocol, tau: float, directory: Path
+) -> dict[str, Path]:
+    """Departures with intervals, the scenario grid, the confusion matrix, and per condition the
+    trajectories on its first roads (every arm), confidence along the first arm's trials and a GIF."""
+    final = results["setup"]["final_checkpoint"]
+    figures = {
+        "departures": plot_departures(results["conditions"], list(protocol.arms), directory / "departures.png"),
+        "scenarios": plot_scenario_grid(
+            {c.suite: protocol.condition_scenarios(c) for c in protocol.conditions}, directory / "scenarios.png"
+        ),
+        "confusion_matrix": plot_confusion_matrix(
+            results["classification"]["confusion_matrix"], directory / "confusion_matrix.png"
+        ),
+    }
+    first_arm = protocol.arms[0]
+    for condition in protocol.conditions:
+        panels: dict[str, dict[str, list[Trial]]] = {}
+        for arm in protocol.arms:
+            for trial in trials[(condition.name, arm)]:
+                name = trial.scenario.route.name
+                if name in panels or len(panels) < TRAJECTORY_PANELS:
+                    panels.setdefault(name, {}).setdefault(arm, []).append(trial)
+        figures[f"trajectories_{condition.name}"] = plot_trajectories(
+            panels, f"{final}, {condition.name}: trajectories", directory / f"trajectories_{condition.name}.png"
+        )
+        firsts = {name: by_arm[first_arm][0] for name, by_arm in panels.items()}
+        figures[f"confidence_{condition.name}"] = plot_confidence(
+            firsts,
+            tau,
+            f"{final}, {condition.name}: confidence and correction case ({first_arm})",
+            directory / f"confidence_{condition.name}.png",
+        )
+        recorded = trials[(condition.name, first_arm)][0]
+        figures[f"camera_{condition.name}"] = write_camera_gif(recorded, directory / f"camera_{condition.name}.gif")
+    return figures

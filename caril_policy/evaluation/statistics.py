@@ -1,0 +1,87 @@
+"""Intervals and paired tests of the experiment.
+
+* Rates (departures, completion as a share): 95% Wilson score interval (``scipy.stats.binomtest``).
+* Means of a metric over training runs x scenarios: a two-level (hierarchical) percentile bootstrap
+  that resamples training runs, then scenarios within each drawn run, so the interval carries both
+  the spread between training seeds and between scenarios. scipy's ``bootstrap`` resamples one level
+  only, hence the few lines here; the resampling generator is seeded, so intervals are reproducible.
+* Paired departures of two arms on the same (run, scenario) pairs: exact McNemar test, i.e. a
+  two-sided binomial test of the discordant pairs (``scipy.stats.binomtest``). Pairs within one
+  training run share a model, so the test treats them as independent; the per-run table shows the
+  spread between runs.
+"""
+
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+CONFIDENCE = 0.95
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 20260101
+
+
+def wilson_interval(successes: int, trials: int, confidence: float = CONFIDENCE) -> list[float] | None:
+    """[low, high] of the Wilson score interval for a proportion; ``None`` without trials."""
+    if trials == 0:
+        return None
+    interval = stats.binomtest(int(successes), int(trials)).proportion_ci(confidence, method="wilson")
+    return [float(interval.low), float(interval.high)]
+
+
+def exact_mcnemar(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant pair counts (1.0 when there are none)."""
+    if only_a + only_b == 0:
+        return 1.0
+    return float(stats.binomtest(int(only_a), int(only_a + only_b), 0.5).pvalue)
+
+
+def hierarchical_bootstrap(
+    values: pd.DataFrame,
+    column: str,
+    *,
+    run: str = "run",
+    unit: str = "scenario",
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    confidence: float = CONFIDENCE,
+    seed: int = BOOTSTRAP_SEED,
+) -> dict:
+    """Mean of ``values[column]`` and its percentile interval, resampling runs then units within runs.
+
+    NaN values (e.g. a shape metric of a run that did not complete) are left out of every mean. With
+    one run only the units are resampled. Returns ``{"mean", "ci95"}`` (``None`` for no data).
+    """
+    table = values.pivot_table(index=run, columns=unit, values=column, aggfunc="first", dropna=False)
+    matrix = table.to_numpy(dtype=np.float64)
+    if matrix.size == 0 or np.isnan(matrix).all():
+        return {"mean": None, "ci95": None}
+    mean = float(np.nanmean(matrix))
+    runs, units = matrix.shape
+    rng = np.random.default_rng(seed)
+    run_draw = rng.integers(0, runs, size=(resamples, runs)) if runs > 1 else np.zeros((resamples, 1), dtype=int)
+    unit_draw = rng.integers(0, units, size=(resamples, runs, units))
+    samples = matrix[run_draw[:, :, None], unit_draw]
+    with warnings.catch_warnings():  # a resample may draw only NaN values: "Mean of empty slice"
+        warnings.simplefilter("ignore", RuntimeWarning)
+        means = np.nanmean(samples.reshape(resamples, -1), axis=1)
+    means = means[np.isfinite(means)]
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(means, [alpha, 1 - alpha]) if means.size else (math.nan, math.nan)
+    return {"mean": mean, "ci95": [float(low), float(high)]}
+
+
+def paired_departures(a: pd.Series, b: pd.Series) -> dict:
+    """Paired outcomes of arm a against arm b (boolean departures on the same index): ``rescued`` (b
+    departed, a did not), ``lost`` (a departed, b did not), the concordant counts and McNemar's p."""
+    a, b = a.astype(bool), b.astype(bool)
+    rescued, lost = int((b & ~a).sum()), int((a & ~b).sum())
+    return {
+        "n_pairs": len(a),
+        "rescued": rescued,
+        "lost": lost,
+        "both_departed": int((a & b).sum()),
+        "neither_departed": int((~a & ~b).sum()),
+        "mcnemar_p": exact_mcnemar(rescued, lost),
+    }
