@@ -4,24 +4,29 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= outputs/demo
-DEMO_EPISODES ?= 8
-DEMO_STEPS ?= 3000
+DEMO_EPISODES ?= 64
+DEMO_STEPS ?= 1500
+DEMO_RUNS ?= 3
+DEMO_SCENARIOS ?= 30
+DEMO_CHECKPOINTS ?= last
+RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
 
 # The first interpreter >= 3.12 among python3.13, python3.12, python3 and pyenv's installed versions.
 PYTHON ?= $(shell for c in python3.13 python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.1[2-9]*/bin/python 2>/dev/null); do \
 	if command -v $$c >/dev/null 2>&1 && $$c -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then echo $$c; break; fi; done)
 
-.PHONY: install system-deps demo test lint bench clean
+.PHONY: install system-deps demo experiment readme test lint bench clean
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "error: no Python >= 3.12 found (lerobot 0.6 needs it); install one or pass PYTHON=..."; exit 1; }
-	@$(MAKE) --no-print-directory system-deps
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -e ".[dev]"
-	@touch $(STAMP)
+	@start=$$(date +%s); \
+	$(MAKE) --no-print-directory system-deps && \
+	$(PYTHON) -m venv $(VENV) && \
+	$(BIN)/python -m pip install --upgrade pip && \
+	$(BIN)/python -m pip install -e ".[dev]" && \
+	echo $$(( $$(date +%s) - start )) > $(STAMP)  # the install's seconds, for the demo's timing.json
 
 # FFmpeg's shared libraries let torchcodec decode video datasets (and silence its traceback on import).
 # Installed with apt-get where that works; everything else runs without them.
@@ -32,17 +37,38 @@ system-deps:
 		|| echo "note: could not install ffmpeg; torchcodec will print a traceback and LeRobot falls back to PyAV"; \
 	else echo "note: install FFmpeg's shared libraries (Debian: apt-get install ffmpeg) for torchcodec"; fi
 
-# The whole experiment on local defaults: record, prepare, train (LeRobot's trainer), evaluate, report.
-# A longer run: make demo DEMO_DIR=outputs/long DEMO_EPISODES=30 DEMO_STEPS=12000
+# The whole experiment on local defaults: record random roads, prepare, train DEMO_RUNS seeds (LeRobot's
+# trainer), evaluate every arm on DEMO_SCENARIOS scenarios per condition, report. Stage times go to
+# $(DEMO_DIR)/timing.json. The bigger version: make experiment.
 demo: $(STAMP)
-	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --episodes $(DEMO_EPISODES) --workers 2 --overwrite
-	$(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --overwrite
-	rm -rf $(DEMO_DIR)/train
-	$(BIN)/lerobot-train --config_path=configs/train_quickstart.json \
-		--dataset.root=$(DEMO_DIR)/prepared/train --output_dir=$(DEMO_DIR)/train --steps=$(DEMO_STEPS)
-	$(BIN)/caril-eval --train-dir $(DEMO_DIR)/train --output $(DEMO_DIR)/eval --overwrite
+	@mkdir -p $(DEMO_DIR); t0=$$(date +%s); \
+	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --scenarios train --episodes $(DEMO_EPISODES) --workers 2 --overwrite \
+	&& t1=$$(date +%s) \
+	&& $(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --train-towns '' --split-towns train \
+		--overwrite \
+	&& t2=$$(date +%s) && rm -rf $(DEMO_DIR)/train \
+	&& for run in $(RUN_SEEDS); do \
+		$(BIN)/lerobot-train --config_path=configs/train_quickstart.json --dataset.root=$(DEMO_DIR)/prepared/train \
+			--output_dir=$(DEMO_DIR)/train/seed_$$run --steps=$(DEMO_STEPS) --seed=$$run || exit 1; \
+	done \
+	&& t3=$$(date +%s) \
+	&& $(BIN)/caril-eval $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run)) \
+		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --output $(DEMO_DIR)/eval --overwrite \
+	&& t4=$$(date +%s) \
+	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
+		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$((t4-t3)) $$((t4-t0)) \
+		> $(DEMO_DIR)/timing.json
 	@echo "report:  $(DEMO_DIR)/eval/report.md"
 	@echo "results: $(DEMO_DIR)/eval/results.json"
+
+experiment:
+	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=6000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
+		DEMO_CHECKPOINTS=first,last
+
+# Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.
+readme: $(STAMP)
+	$(BIN)/python -m caril_policy.evaluation.readme --readme README.md \
+		--run demo=outputs/demo $(if $(wildcard outputs/experiment/eval/results.json),--run experiment=outputs/experiment)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

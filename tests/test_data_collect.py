@@ -16,7 +16,6 @@ from lerobot.datasets import LeRobotDataset
 
 from caril_policy.data import collect, prepare
 from caril_policy.data.cards import render_dataset_card
-from caril_policy.data.dart import make_env
 from caril_policy.data.metadata import (
     ACTION_KEY,
     EXECUTED_ACTION_KEY,
@@ -29,6 +28,8 @@ from caril_policy.data.metadata import (
 )
 from caril_policy.data.recording import TEST_INTERRUPT_ENV
 from caril_policy.data.shards import staging_dir_for
+from caril_policy.sim import CarilDrivingEnv, World, draw_scenario
+from caril_policy.sim.roads import town_route
 from tests.test_data_support import decode_png, read_table
 
 IMAGE = "observation.images.front"
@@ -58,6 +59,23 @@ def collected(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("collect") / "tiny"
     assert run(out) == 0
     return out
+
+
+SCENARIO_ARGS = ["--scenarios", "train", "--episodes", "3", "--max-steps", "12", "--image-size", "32", "--seed", "7"]
+
+
+@pytest.fixture(scope="module")
+def scenario_collection(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("collect") / "roads"
+    assert collect.main(["--output", str(out), *SCENARIO_ARGS, "--pilot-episodes", "1", "--workers", "1"]) == 0
+    return out
+
+
+def episode_road(caril: dict, episode: dict):
+    """The road an episode was recorded on, rebuilt from the dataset's own record."""
+    if caril["collection"]["scenarios"]:
+        return draw_scenario(episode["town"], episode["scenario_index"], caril["collection"]["seed"], "record").route
+    return town_route(episode["town"], episode["route"])
 
 
 def test_dataset_loads_with_lerobot(collected):
@@ -111,16 +129,19 @@ def test_caril_json(collected):
     assert [e["episode_index"] for e in caril["episodes_table"]] == list(range(EPISODES))
 
 
-def test_action_is_the_expert_label_at_the_visited_state(collected):
-    """Replay each episode with its recorded executed actions: the env's expert_action at every
-    visited state is the recorded `action`, and the observation is the recorded image."""
+@pytest.mark.parametrize("dataset", ["collected", "scenario_collection"])
+def test_action_is_the_expert_label_at_the_visited_state(dataset, request):
+    """Replay each episode in the world recorded in meta/caril.json with its recorded executed actions:
+    the env's expert_action at every visited state is the recorded `action`, and the observation is the
+    recorded image."""
+    collected = request.getfixturevalue(dataset)
     caril = read_caril_metadata(collected)
     rows = read_table(collected).to_pylist()
     differs = 0
     for episode in caril["episodes_table"]:
         frames = [r for r in rows if r["episode_index"] == episode["episode_index"]]
         assert [r["frame_index"] for r in frames] == list(range(episode["frames"]))
-        env = make_env(caril["collection"], episode["town"], episode["route"], caril["steering_range_rad"])
+        env = CarilDrivingEnv(route=episode_road(caril, episode), world=World.from_dict(caril["world"]))
         obs, info = env.reset(seed=episode["seed"])
         for row in frames:
             assert row[ACTION_KEY] == np.float32(info["expert_action"])
@@ -131,6 +152,18 @@ def test_action_is_the_expert_label_at_the_visited_state(collected):
             obs, _, _, _, info = env.step(np.array([row[EXECUTED_ACTION_KEY]], dtype=np.float32))
             assert info["applied_action"] == pytest.approx(row[EXECUTED_ACTION_KEY])
     assert differs > 0.9 * len(rows)  # noise > 0: executed != label
+
+
+def test_scenario_collection_records_one_random_road_per_episode(scenario_collection):
+    caril = read_caril_metadata(scenario_collection)
+    episodes = caril["episodes_table"]
+    assert caril["scenarios"] == "train" and [e["scenario_index"] for e in episodes] == [0, 1, 2]
+    roads = [episode_road(caril, e) for e in episodes]
+    assert len({road.segments for road in roads}) == 3 and all(road.town == "train" for road in roads)
+    dataset = LeRobotDataset("local/roads", root=scenario_collection)
+    tasks = {parse_task(task) for task in dataset.meta.tasks.index}
+    assert tasks == {("train", road.name) for road in roads}
+    assert World.from_dict(caril["world"]).image_size == (32, 32)
 
 
 def test_same_seed_same_data_whatever_the_workers(collected, tmp_path):

@@ -5,7 +5,15 @@ import pandas as pd
 import pytest
 import torch
 
-from caril_policy.evaluation.experiment import DRIVING_METRICS, MODES, paired_outcomes, summarize, trial_metrics
+from caril_policy.evaluation.arms import ARMS, LoadedPolicy
+from caril_policy.evaluation.experiment import (
+    DRIVING_METRICS,
+    arm_statistics,
+    paired_arms,
+    stream_seed,
+    summarize,
+    trial_metrics,
+)
 from caril_policy.evaluation.rollout import run_trials
 from caril_policy.evaluation.route_metrics import (
     SHAPE_METRICS,
@@ -13,7 +21,8 @@ from caril_policy.evaluation.route_metrics import (
     route_similarity,
     trim_at_goal,
 )
-from caril_policy.sim import CarilDrivingEnv
+from caril_policy.evaluation.statistics import wilson_interval
+from caril_policy.sim import World, draw_scenarios, paper_scenarios
 from tests.synthetic import pilotnet_policy
 
 
@@ -50,64 +59,103 @@ def test_trim_at_goal_interpolates_the_crossing():
     assert np.allclose(trim_at_goal(trajectory, trajectory[:, 0], 10.0)[-1], [10, 0])
 
 
-def test_summaries_and_paired_outcomes():
-    runs = pd.DataFrame(
-        {
-            "route": ["a"] * 4,
-            "seed": [0, 1, 0, 1],
-            "mode": [MODES[False]] * 2 + [MODES[True]] * 2,
-            "departure": [1.0, 0.0, 0.0, 1.0],
-            "completed": [False, True, True, False],
-            **{m: [4.0, 2.0, 1.0, 3.0] for m in SHAPE_METRICS},
-            **{m: [0.5] * 4 for m in DRIVING_METRICS if m != "departure"},
-        }
+def _trials_frame(departures: dict[str, list[int]], frechet: dict[str, list[float]]) -> pd.DataFrame:
+    rows = []
+    for arm, values in departures.items():
+        for i, departed in enumerate(values):
+            rows.append(
+                {"run": f"r{i % 2}", "scenario": f"s{i // 2}", "arm": arm, "route_type": "one_turn"}
+                | {"departure": float(departed), "completed": not departed, "frechet": frechet[arm][i]}
+                | {m: 0.5 for m in SHAPE_METRICS if m != "frechet"}
+                | {m: 0.5 for m in DRIVING_METRICS if m != "departure"}
+            )
+    return pd.DataFrame(rows)
+
+
+def test_summaries_per_arm_and_paired_arms():
+    trials = _trials_frame(
+        {"caril": [0, 0, 1, 0], "regression": [1, 0, 0, 1]},
+        {"caril": [1.0, 2.0, 9.0, 1.0], "regression": [9.0, 2.0, 1.0, 9.0]},
     )
-    assert paired_outcomes(runs) == {"rescued": 1, "lost": 1, "both_departed": 0, "neither_departed": 0}
-    summary = summarize(runs[runs["mode"] == MODES[False]])
-    assert summary["frechet_mean"] == 3.0 and summary["frechet_std"] == 1.0
-    assert summary["frechet_completed_mean"] == 2.0 and summary["n_completed"] == 1 and summary["departures"] == 1
+    summary = summarize(trials[trials["arm"] == "regression"])
+    assert summary["frechet_mean"] == 5.25 and summary["departures"] == 2 and summary["n_completed"] == 2
+    assert summary["frechet_completed_mean"] == 1.5
+    stats = arm_statistics(trials[trials["arm"] == "caril"])
+    assert stats["departures"] == 1 and stats["departure_rate"] == 0.25 and stats["n_training_runs"] == 2
+    assert stats["ci95"] == pytest.approx(wilson_interval(1, 4))
+    assert stats["frechet"]["mean"] == 3.25 and stats["frechet_completed"]["mean"] == pytest.approx(4 / 3)
+    pair = paired_arms(trials, "caril", "regression")
+    assert (pair["rescued"], pair["lost"], pair["n_pairs"]) == (2, 1, 4)
+    assert pair["frechet_difference"]["mean"] == pytest.approx(-2.0)
 
 
 @pytest.fixture(scope="module")
-def steering_policy():
+def steering_policy() -> LoadedPolicy:
     """A 64x64 pilotnet policy whose classifier is sure of the rightmost bin (case 2 while near zero)."""
     torch.manual_seed(0)
     policy, preprocessor, postprocessor = pilotnet_policy()
     with torch.no_grad():
         policy.model.classification_head[-1].bias[10] = 30.0
-    return policy, preprocessor, postprocessor
+    return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
 
 
-def make_env(**overrides):
-    return lambda: CarilDrivingEnv(town="town_b", route="one_turn", image_size=(64, 64), **overrides)
+@pytest.fixture(scope="module")
+def uncertain_policy() -> LoadedPolicy:
+    """A 64x64 pilotnet policy whose classifier leans to the centre bin without being sure (case 4: the
+    sampled correction draws around the regression)."""
+    torch.manual_seed(1)
+    policy, preprocessor, postprocessor = pilotnet_policy()
+    with torch.no_grad():
+        policy.model.classification_head[-1].bias[5] = 3.0
+    return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
 
 
-def test_trials_log_the_policys_diagnostics_and_share_seeds_across_modes(steering_policy):
-    policy, pre, post = steering_policy
-    seeds = [3, 4, 5]
-    disturbed = make_env(disturbance_sigma=0.1)
-    without = run_trials(policy, pre, post, disturbed, seeds, correction=False, record_frames_of=4)
-    with_ = run_trials(policy, pre, post, disturbed, seeds, correction=True)
-    assert policy.config.correction_enabled  # restored after the trials
+WORLD = World(image_size=(64, 64))
+
+
+def _seeds(scenarios, arm="caril", run=0):
+    return [stream_seed(s, arm, run) for s in scenarios]
+
+
+def test_trials_log_the_arms_diagnostics_and_share_scenarios_across_arms(steering_policy):
+    scenarios = paper_scenarios("town_b", trials=3, routes=("one_turn",), base_seed=3)
+    disturbed = WORLD.replace(disturbance_sigma=0.1)
+    plain = ARMS["regression"].build(steering_policy)
+    without = run_trials(plain, scenarios, disturbed, _seeds(scenarios), record_frames_of=1)
+    with_ = run_trials(ARMS["caril"].build(steering_policy), scenarios, disturbed, _seeds(scenarios))
+    assert steering_policy.policy.config.correction_enabled  # arms never change the config
     for a, b in zip(without, with_, strict=True):
         assert a.seed == b.seed
-        assert a.steps.loc[0, "lateral_offset"] == b.steps.loc[0, "lateral_offset"]  # same spawn per seed
+        assert a.steps.loc[0, "lateral_offset"] == b.steps.loc[0, "lateral_offset"]  # same spawn per scenario
     assert len({trial.steps.loc[0, "lateral_offset"] for trial in without}) == 3
-    plain = without[0].steps
-    assert (plain["policy_action"] == plain["regression"]).all()  # correction off: the raw regression
-    assert not np.allclose(plain["applied_action"], plain["policy_action"])  # the disturbance is applied
+    steps = without[0].steps
+    assert (steps["policy_action"] == steps["regression"]).all()  # correction off: the raw regression
+    assert not np.allclose(steps["applied_action"], steps["policy_action"])  # the disturbance is applied
     corrected = with_[0].steps
     assert (corrected["case"] == 2).all() and np.allclose(corrected["policy_action"], corrected["corrected"])
     assert corrected["corrected"].between(9 / 11, 1.0).all()  # inside the rightmost bin
     assert len(without[1].frames) == len(without[1].steps) and not without[0].frames
 
 
+def test_a_trial_gives_the_same_log_alone_and_in_batches_of_any_size(uncertain_policy):
+    scenarios = draw_scenarios("train", 12)
+    world = WORLD.replace(disturbance_sigma=0.1, max_steps=60)
+    arm = ARMS["caril"].build(uncertain_policy)
+    batch = run_trials(arm, scenarios, world, _seeds(scenarios))
+    assert (batch[5].steps["case"] == 4).all()  # the sampled case-4 jitter draws from the trial's stream
+    assert len({len(trial.steps) for trial in batch}) > 1  # trials leave the batch at different steps
+    for index in (0, 5, 11):
+        (alone,) = run_trials(arm, scenarios[index : index + 1], world, _seeds(scenarios)[index : index + 1])
+        pd.testing.assert_frame_equal(alone.steps, batch[index].steps, check_exact=True)
+    other_run = run_trials(arm, scenarios[:1], world, _seeds(scenarios[:1], run=1))
+    assert not np.array_equal(other_run[0].steps["corrected"], batch[0].steps["corrected"])
+
+
 def test_trial_metrics_of_a_departure(steering_policy):
-    policy, pre, post = steering_policy
-    env = make_env()()
-    (trial,) = run_trials(policy, pre, post, make_env(), [0], correction=True)
+    scenarios = paper_scenarios("town_b", trials=1, routes=("one_turn",))
+    (trial,) = run_trials(ARMS["caril"].build(steering_policy), scenarios, WORLD, _seeds(scenarios))
     assert trial.off_road and not trial.goal_reached  # steering hard right leaves the lane
-    metrics = trial_metrics(trial, env.reference_path(), env.route_length, 100)
+    metrics = trial_metrics(trial, 100)
     assert metrics["departure"] == 1.0 and not metrics["completed"]
     assert metrics["case2_share"] == 1.0 and 0 < metrics["completion"] < 0.5
     assert metrics["max_abs_lateral"] > 1.0 and metrics["frechet"] > 10

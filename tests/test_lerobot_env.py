@@ -9,6 +9,7 @@ import pytest
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 
+from caril_policy.sim import World
 from tests.synthetic import pilotnet_policy
 
 BIN = Path(sys.executable).parent
@@ -35,11 +36,14 @@ def test_env_config_builds_the_driving_world_with_lerobot_features():
     assert config.features_map == {"action": "action", "pixels/front": IMAGE}
     env = make_env(config, n_envs=2)["caril_driving"][0]
     observation, _ = env.reset(seed=[0, 1])
-    assert observation["pixels"]["front"].shape == (2, 48, 160, 3)
+    assert observation["pixels"]["front"].shape == (2, 48, World().image_size[1], 3)
     assert env.call("_max_episode_steps")[0] == env.call("max_steps")[0]
     env.close()
     with pytest.raises(ValueError, match="unknown route"):
         EnvConfig.get_choice_class("caril_driving")(task="three_turn")
+    with pytest.raises(ValueError, match="unknown palette"):
+        EnvConfig.get_choice_class("caril_driving")(palette="night")
+    assert config.world == World(image_size=(48, World().image_size[1]), max_steps=config.world.max_steps)
 
 
 def test_lerobot_eval_drives_the_policy_and_writes_its_report(checkpoint, tmp_path):

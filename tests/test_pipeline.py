@@ -1,20 +1,24 @@
-"""The whole pipeline through its real commands: caril-collect -> caril-prepare -> lerobot-train -> caril-eval."""
+"""The whole pipeline through its real commands: caril-collect -> caril-prepare -> lerobot-train (two
+training runs) -> caril-eval, and what its results, report and figures hold."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from caril_policy.evaluation import cli as eval_cli
+from caril_policy.evaluation.arms import ARMS, ArmSpec
 from caril_policy.evaluation.rollout import STEP_COLUMNS
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
-ROUTES = ("straight", "one_turn")
-CONDITIONS = ("nominal", "disturbed")
+CONDITIONS = ("nominal", "paper")
+ARM_NAMES = ("caril", "caril_expected", "regression")
+EVAL_ARGS = ("--conditions", ",".join(CONDITIONS), "--scenarios", 3, "--trials", 1, "--n-points", 50)
 
 
 def run(command: str, *args) -> subprocess.CompletedProcess:
@@ -27,76 +31,140 @@ def run(command: str, *args) -> subprocess.CompletedProcess:
 def pipeline(tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("pipeline")
     run(
-        "caril-collect",
-        "--output", work / "raw", "--towns", "town_a,town_b", "--routes", ",".join(ROUTES),
-        "--episodes", 2, "--max-steps", 80, "--image-size", 64, "--workers", 2,
-    )  # fmt: skip
-    run("caril-prepare", "--input", work / "raw", "--output", work / "prepared")
-    run(
-        "lerobot-train",
-        f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
-        f"--dataset.root={work / 'prepared' / 'train'}",
-        f"--output_dir={work / 'train'}",
-        "--steps=4", "--save_freq=2", "--batch_size=16", "--log_freq=2",
+        "caril-collect", "--output", work / "raw", "--scenarios", "train", "--episodes", 6, "--max-steps", 80,
+        "--image-size", 64, "--workers", 2,
     )  # fmt: skip
     run(
-        "caril-eval",
-        "--train-dir", work / "train", "--output", work / "eval", "--routes", ",".join(ROUTES),
-        "--conditions", ",".join(CONDITIONS), "--trials", 2, "--n-points", 50,
-    )  # fmt: skip
+        "caril-prepare",
+        "--input",
+        work / "raw",
+        "--output",
+        work / "prepared",
+        "--train-towns",
+        "",
+        "--split-towns",
+        "train",
+    )
+    for seed in (1, 2):
+        run(
+            "lerobot-train",
+            f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
+            f"--dataset.root={work / 'prepared' / 'train'}",
+            f"--output_dir={work / 'train' / f'seed_{seed}'}",
+            f"--seed={seed}", "--steps=4", "--save_freq=2", "--batch_size=16", "--log_freq=2",
+        )  # fmt: skip
+    train_dirs = [arg for seed in (1, 2) for arg in ("--train-dir", work / "train" / f"seed_{seed}")]
+    run("caril-eval", *train_dirs, "--output", work / "eval", "--checkpoints", "first,last", *EVAL_ARGS)
     return work / "eval"
 
 
-def test_results_have_the_papers_tables_for_every_condition_and_checkpoint(pipeline):
+def train_dirs(pipeline: Path) -> list[str]:
+    return [str(arg) for seed in (1, 2) for arg in ("--train-dir", pipeline.parent / "train" / f"seed_{seed}")]
+
+
+def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pipeline):
     results = json.loads((pipeline / "results.json").read_text())
-    assert set(results["checkpoints"]) == {"step_2", "step_4"}
-    assert results["setup"]["final_checkpoint"] == "step_4"
-    for block in (results, *results["conditions"].values()):
-        for route in ROUTES:
-            for mode in ("with_correction", "without_correction"):
-                row = block["routes"][route][mode]
-                assert row["n_runs"] == 2
-                assert {"frechet_mean", "dtw_std", "area_mean", "curve_length_mean", "departure_mean"} <= set(row)
-        assert set(block["overall"]) == {"with_correction", "without_correction"}
-        assert set(block["paired"]) == {"rescued", "lost", "both_departed", "neither_departed"}
-    assert set(results["conditions"]) == set(CONDITIONS)
-    assert results["routes"] == results["conditions"]["nominal"]["routes"]
+    assert list(results["arms"]) == list(ARM_NAMES) and results["n_training_runs"] == 2
+    assert set(results["checkpoints"]) == {"step_2", "step_4"} and results["setup"]["final_checkpoint"] == "step_4"
+    assert list(results["conditions"]) == list(CONDITIONS)
+    for condition in results["conditions"].values():
+        assert condition["n_scenarios"] == 3 and condition["n_training_runs"] == 2
+        for arm in ARM_NAMES:
+            stats = condition["arms"][arm]
+            assert stats["n_trials"] == 6 and 0.0 <= stats["departure_rate"] <= 1.0
+            low, high = stats["ci95"]
+            assert low <= stats["departure_rate"] <= high
+            for metric in ("frechet", "dtw", "area", "curve_length", "completion"):
+                assert {"mean", "ci95"} <= set(stats[metric])
+            assert set(condition["runs"]) == {"seed_1", "seed_2"}
+        pair = condition["paired"]["caril__vs__regression"]
+        assert {"rescued", "lost", "mcnemar_p", "frechet_difference"} <= set(pair) and pair["n_pairs"] == 6
+        assert set(condition["paired"]) >= {"caril__vs__caril_expected", "caril_expected__vs__regression"}
+        # the first versions' keys, as aliases of the CARIL pair
+        assert condition["overall"]["with_correction"] == condition["overall"]["caril"]
+        assert condition["overall"]["without_correction"] == condition["overall"]["regression"]
+        assert condition["paired"]["rescued"] == pair["rescued"] and condition["paired"]["lost"] == pair["lost"]
+        assert {"with_correction", "without_correction"} <= set(next(iter(condition["routes"].values())))
+    assert results["routes"] == results["conditions"]["paper"]["routes"]
+    assert set(results["routes"]) == {"straight", "one_turn", "two_turn"}
     assert 0.0 <= results["classification"]["accuracy"] <= 1.0
     assert len(results["classification"]["confusion_matrix"]) == 11
+    assert len(results["classification_spread"]["accuracy"]["runs"]) == 2
 
 
-def test_every_trial_is_logged_and_summarised(pipeline):
+def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
     trials = pd.read_csv(pipeline / "trials.csv")
-    assert len(trials) == 2 * len(CONDITIONS) * len(ROUTES) * 2 * 2  # checkpoints x conditions x routes x modes x seeds
+    # 2 runs x 2 checkpoints x (3 + 3 scenarios) x 3 arms
+    assert len(trials) == 2 * 2 * 6 * 3
     for log in trials["log"]:
         steps = pd.read_csv(pipeline / log)
         assert tuple(steps.columns) == STEP_COLUMNS and len(steps) > 0
         assert steps["case"].between(1, 4).all()
-    seeds = trials.groupby("mode")["seed"].apply(sorted)
-    assert seeds["with_correction"] == seeds["without_correction"]
+    scenarios = trials.groupby("arm")["scenario"].apply(lambda s: sorted(set(s)))
+    assert all(s == scenarios["caril"] for s in scenarios)
+    first_steps = trials.groupby(["scenario", "run", "checkpoint"])["seed"].nunique()
+    assert (first_steps == 1).all()
+
+
+def test_the_same_inputs_give_a_byte_identical_results_json(pipeline, tmp_path):
+    again = tmp_path / "again"
+    eval_cli.main([*train_dirs(pipeline), "--output", str(again), "--checkpoints", "first,last", *map(str, EVAL_ARGS)])
+    assert (again / "results.json").read_bytes() == (pipeline / "results.json").read_bytes()
 
 
 def test_report_and_figures(pipeline):
     report = (pipeline / "report.md").read_text()
-    for heading in ("Table III", "Tables IV-VI", "Driving in every condition", "What the numbers say"):
+    for heading in ("What the numbers say", "Departures per condition", "Paired comparisons", "Per training run",
+                    "Table III", "Tables IV-VI", "Scenarios"):  # fmt: skip
         assert heading in report
+    assert "significant at 0.05" in report or "nothing to test" in report
     figures = pipeline / "figures"
-    expected = ["confusion_matrix.png"] + [
+    expected = ["confusion_matrix.png", "departures.png", "scenarios.png"] + [
         f"{kind}_{c}.png" for c in CONDITIONS for kind in ("trajectories", "confidence")
     ]
     for name in expected:
         assert (figures / name).stat().st_size > 10_000
         assert f"figures/{name}" in report
-    assert list(figures.glob("camera_*.gif"))
+    assert len(list(figures.glob("camera_*.gif"))) == len(CONDITIONS)
+
+
+class SteerLeft:
+    """A new arm for the test: always steers hard left."""
+
+    def begin(self, stream_seeds):
+        pass
+
+    def act(self, observation, rows):
+        batch = len(next(iter(observation.values())))
+        diagnostics = {key: np.full(batch, np.nan) for key in ("regression", "confidence", "entropy", "corrected")}
+        diagnostics |= {key: np.zeros(batch, dtype=int) for key in ("case", "class_bin", "regression_bin")}
+        return np.full((batch, 1), -1.0, dtype=np.float32), diagnostics | {"policy_action": np.full(batch, -1.0)}
+
+
+def test_a_new_arm_is_one_entry_in_the_arm_table(pipeline, tmp_path, monkeypatch):
+    monkeypatch.setitem(ARMS, "steer_left", ArmSpec("steer_left", "always full left", lambda loaded: SteerLeft()))
+    output = tmp_path / "eval"
+    eval_cli.main(
+        [*train_dirs(pipeline), "--output", str(output), "--arms", "steer_left,regression", *map(str, EVAL_ARGS)]
+    )
+    results = json.loads((output / "results.json").read_text())
+    assert list(results["arms"]) == ["steer_left", "regression"]
+    for condition in results["conditions"].values():
+        assert condition["arms"]["steer_left"]["departure_rate"] == 1.0  # full left always leaves the lane
+        assert "steer_left__vs__regression" in condition["paired"]
+    assert "steer_left" in (output / "report.md").read_text()
 
 
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--trials", "0"], "--trials must be positive"),
+        (["--trials", "0"], "--trials must be at least 1"),
+        (["--scenarios", "0"], "--scenarios must be at least 1"),
         (["--conditions", "nominal,foggy"], "unknown condition"),
-        (["--routes", "three_turn"], "unknown route"),
-        ([], "give --train-dir or at least one --checkpoint"),
+        (["--arms", "caril,oracle"], "unknown arm"),
+        (["--arms", "caril,caril"], "named twice"),
+        (["--town", "town_z"], "unknown town"),
+        ([], "give at least one --train-dir or --checkpoint"),
     ],
 )
 def test_caril_eval_rejects_bad_input_before_any_work(args, message, tmp_path, capsys):
@@ -109,11 +177,11 @@ def test_caril_eval_rejects_bad_input_before_any_work(args, message, tmp_path, c
 
 def test_caril_eval_never_overwrites_without_the_flag_nor_anything_but_its_own_output(pipeline, capsys):
     with pytest.raises(SystemExit):
-        eval_cli.main(["--train-dir", str(pipeline.parent / "train"), "--output", str(pipeline)])
+        eval_cli.main([*train_dirs(pipeline), "--output", str(pipeline)])
     assert "pass --overwrite" in capsys.readouterr().err
     assert (pipeline / "results.json").is_file()
     raw = pipeline.parent / "raw"
     with pytest.raises(SystemExit):
-        eval_cli.main(["--train-dir", str(pipeline.parent / "train"), "--output", str(raw), "--overwrite"])
+        eval_cli.main([*train_dirs(pipeline), "--output", str(raw), "--overwrite"])
     assert "not a caril-eval output" in capsys.readouterr().err
     assert (raw / "meta" / "info.json").is_file()

@@ -79,7 +79,9 @@ def test_observation_matches_space(camera, size):
 @pytest.mark.parametrize("palette", list(PALETTES))
 @pytest.mark.parametrize("camera", ["front", "bev"])
 def test_frames_show_road_and_markings_and_change_through_a_turn(camera, palette):
-    env = CarilDrivingEnv(town="town_a", route="one_turn", camera=camera, palette=palette, initial_offset=0.0)
+    env = CarilDrivingEnv(
+        town="town_a", route="one_turn", camera=camera, palette=palette, initial_offset=0.0, image_size=(160, 160)
+    )
     obs, info = env.reset(seed=0)
     frames = {"start": obs["pixels"][camera]}
     colors = PALETTES[palette]
@@ -105,7 +107,7 @@ def test_cameras_are_not_mirrored():
     """A car right of its lane centre sees the solid right edge line closer to the image centre."""
     columns = {}
     for camera, row in (("front", 100), ("bev", 100)):
-        env = CarilDrivingEnv(route="straight", camera=camera, initial_offset=0.75)
+        env = CarilDrivingEnv(route="straight", camera=camera, initial_offset=0.75, image_size=(160, 160))
         for seed in range(50):
             obs, info = env.reset(seed=seed)
             side = "right" if info["lateral_offset"] > 0.4 else "left" if info["lateral_offset"] < -0.4 else None

@@ -2,8 +2,10 @@
 
 An arm is one entry of :data:`ARMS`: a name, a sentence for the report, and a builder that turns a
 :class:`LoadedPolicy` into an object with ``begin(stream_seeds)`` (a new batch of trials, one random
-stream per trial) and ``act(observation, rows)`` (steer the active trials ``rows``; returns the
-actions and the per-step diagnostics of :data:`DIAGNOSTICS`). The rollout, the metrics and the report
+stream per trial) and ``act(observation, rows)`` (steer the active trials ``rows``; the observation
+batch may hold padding after ``len(rows)`` rows, whose outputs are discarded and which must not draw
+from any trial's stream; returns actions and the per-step diagnostics of :data:`DIAGNOSTICS` for
+every row of the batch). The rollout, the metrics and the report
 only ever see arm names; adding an arm is adding an entry here.
 
 Arms never change a policy's config: they pass how to act with each ``select_action`` call.
@@ -70,18 +72,20 @@ class CarilArm:
     def __init__(self, loaded: LoadedPolicy, correction: bool, mode: str = "sampled"):
         self.loaded, self.correction, self.mode = loaded, correction, mode
         self.generators: list[torch.Generator] = []
+        self.padding: torch.Generator | None = None
 
     def begin(self, stream_seeds: list[int]) -> None:
         self.loaded.policy.reset()
         device = self.loaded.policy.bin_edges.device
         self.generators = [torch.Generator(device=device).manual_seed(seed) for seed in stream_seeds]
+        self.padding = torch.Generator(device=device).manual_seed(0)
 
     def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         policy = self.loaded.policy
         batch = self.loaded.preprocessor(observation)
-        raw = policy.select_action(
-            batch, correction=self.correction, mode=self.mode, generators=[self.generators[r] for r in rows]
-        )
+        generators = [self.generators[r] for r in rows]
+        generators += [self.padding] * (len(batch[policy.image_key]) - len(rows))
+        raw = policy.select_action(batch, correction=self.correction, mode=self.mode, generators=generators)
         action = self.loaded.postprocessor(raw).numpy()
         step, scale = policy.last_step, policy.config.steering_scale
         diagnostics = {

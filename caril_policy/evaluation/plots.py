@@ -153,8 +153,9 @@ def write_camera_gif(trial: Trial, path: Path, size: int = 192, every: int = 2, 
         image = cv2.resize(frame, (size, size), interpolation=cv2.INTER_NEAREST)
         confident = step["confidence"]
         cv2.rectangle(image, (6, 6), (size - 6, 18), (30, 30, 30), -1)
-        color = (60, 200, 60) if confident >= 0.9 else (230, 170, 40) if confident >= 0.5 else (220, 60, 60)
-        cv2.rectangle(image, (6, 6), (6 + int((size - 12) * confident), 18), color, -1)
+        if np.isfinite(confident):  # an arm without a confidence logs NaN
+            color = (60, 200, 60) if confident >= 0.9 else (230, 170, 40) if confident >= 0.5 else (220, 60, 60)
+            cv2.rectangle(image, (6, 6), (6 + int((size - 12) * confident), 18), color, -1)
         lines = (f"confidence {confident:.2f}  case {int(step['case'])}", f"steering {step['applied_action']:+.2f}")
         for row, text in enumerate(lines):
             cv2.putText(

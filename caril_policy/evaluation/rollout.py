@@ -4,7 +4,8 @@ Observations go through LeRobot's own path (``preprocess_observation`` -> the ar
 preprocessor -> ``select_action`` -> postprocessor), exactly as in ``lerobot-eval``; the per-step
 diagnostics are what the arm decided with, never recomputed. Each trial's random draws come from its
 scenario (spawn, disturbance: the env's reset seed) and its own stream seed (the sampled correction),
-so a trial gives the same log alone or in a batch of any size.
+so a trial gives the same log alone or in a batch of any size (the policy always sees batches of
+``CHUNK`` observations, padded).
 """
 
 from dataclasses import dataclass, field
@@ -19,6 +20,7 @@ from caril_policy.sim import CarilDrivingEnv, Scenario, World
 # Per-step columns of a trial log; the state columns describe the car when the action was chosen (the
 # state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress,
 # final_lateral_offset).
+CHUNK = 16  # observations per policy call (see _act_in_chunks)
 STEP_COLUMNS = ("step", "x", "y", "heading", "lateral_offset", "progress", *DIAGNOSTICS, "applied_action")
 
 
@@ -53,6 +55,20 @@ class Trial:
         return np.append(self.steps["lateral_offset"].to_numpy(), self.final_lateral_offset)
 
 
+def _act_in_chunks(arm: Arm, images: list[np.ndarray], camera: str, rows: list[int]):
+    """``arm.act`` on chunks of exactly ``CHUNK`` images (the last one padded with copies of its first
+    image): a network's output for a row can change in the last bits with the batch size on CPU, so a
+    fixed size makes each trial's result independent of how many others run beside it."""
+    actions, diagnostics = [], []
+    for start in range(0, len(rows), CHUNK):
+        chunk = images[start : start + CHUNK]
+        pixels = np.stack(chunk + [chunk[0]] * (CHUNK - len(chunk)))
+        action, diagnostic = arm.act(preprocess_observation({"pixels": {camera: pixels}}), rows[start : start + CHUNK])
+        actions.append(action[: len(chunk)])
+        diagnostics.append({key: value[: len(chunk)] for key, value in diagnostic.items()})
+    return np.concatenate(actions), {key: np.concatenate([d[key] for d in diagnostics]) for key in diagnostics[0]}
+
+
 def run_trials(
     arm: Arm,
     scenarios: list[Scenario],
@@ -73,10 +89,9 @@ def run_trials(
     frames: list[np.ndarray] = []
     active = list(range(len(scenarios)))
     while active:
-        pixels = np.stack([observations[i]["pixels"][camera] for i in active])
         if record_frames_of in active:
             frames.append(observations[record_frames_of]["pixels"][camera])
-        action, diagnostics = arm.act(preprocess_observation({"pixels": {camera: pixels}}), active)
+        action, diagnostics = _act_in_chunks(arm, [observations[i]["pixels"][camera] for i in active], camera, active)
         still_active = []
         for row, i in enumerate(active):
             info = infos[i]
