@@ -39,10 +39,12 @@ system-deps:
 
 # The whole experiment on local defaults: record random roads, prepare, train DEMO_RUNS seeds (LeRobot's
 # trainer), evaluate every arm on DEMO_SCENARIOS scenarios per condition, report. Stage times go to
-# $(DEMO_DIR)/timing.json. The bigger version: make experiment.
+# $(DEMO_DIR)/timing.json. The bigger version: make experiment. The steering range is fixed at 30 deg (the
+# automatic choice for the training roads is 20 deg, too little for the held-out roads' 14 m curves).
 demo: $(STAMP)
 	@mkdir -p $(DEMO_DIR); t0=$$(date +%s); \
-	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --scenarios train --episodes $(DEMO_EPISODES) --workers 2 --overwrite \
+	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --scenarios train --episodes $(DEMO_EPISODES) --steering-range 30 \
+		--workers 2 --overwrite \
 	&& t1=$$(date +%s) \
 	&& $(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --train-towns '' --split-towns train \
 		--overwrite \

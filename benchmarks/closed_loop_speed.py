@@ -2,8 +2,9 @@
 and the route metrics' time per trial against the time the trial took to drive.
 
 For each (backbone, image size) it drives town_b's straight route: the env alone with a constant
-action, then caril-eval's rollout (LeRobot preprocessing, select_action with the correction, the
-per-step log) with one env and with a batch of 10 seeded envs, then computes one trial's metrics.
+action, then caril-eval's rollout of the ``caril`` arm (LeRobot preprocessing, select_action with the
+correction, the per-step log) with one env and with a batch of 10 seeded envs, then computes one
+trial's metrics.
 Run: .venv/bin/python benchmarks/closed_loop_speed.py
 """
 
@@ -14,16 +15,22 @@ import numpy as np
 import torch
 from untrained_policy import untrained_policy
 
-from caril_policy.evaluation.experiment import trial_metrics
+from caril_policy.evaluation.arms import ARMS, LoadedPolicy
+from caril_policy.evaluation.experiment import stream_seed, trial_metrics
 from caril_policy.evaluation.rollout import run_trials
-from caril_policy.sim import CarilDrivingEnv
+from caril_policy.sim import CarilDrivingEnv, World, paper_scenarios
 
 CASES = (("pilotnet", 64), ("resnet18", 64), ("resnet18", 160))
 N_POINTS = 200
 
 
-def env_alone(make_env, steps: int) -> float:
-    env, done, count, start = make_env(), True, 0, time.perf_counter()
+def env_alone(world: World, steps: int) -> float:
+    env, done, count, start = (
+        CarilDrivingEnv(town="town_b", route="straight", world=world),
+        True,
+        0,
+        time.perf_counter(),
+    )
     while count < steps:
         if done:
             env.reset(seed=count)
@@ -32,11 +39,12 @@ def env_alone(make_env, steps: int) -> float:
     return count / (time.perf_counter() - start)
 
 
-def closed_loop(policy, pre, post, make_env, seeds) -> tuple[float, list, float]:
+def closed_loop(loaded: LoadedPolicy, world: World, trials: int) -> tuple[float, list, float]:
+    scenarios = paper_scenarios("town_b", trials, routes=("straight",))
     start = time.perf_counter()
-    trials = run_trials(policy, pre, post, make_env, seeds, correction=True)
+    done = run_trials(ARMS["caril"].build(loaded), scenarios, world, [stream_seed(s, "caril", 0) for s in scenarios])
     seconds = time.perf_counter() - start
-    return sum(len(t.steps) for t in trials) / seconds, trials, seconds / len(seeds)
+    return sum(len(t.steps) for t in done) / seconds, done, seconds / trials
 
 
 def main() -> None:
@@ -50,15 +58,13 @@ def main() -> None:
             policy.model.regression_head[-1].bias.zero_()
             policy.model.classification_head[-1].bias[5] = 30.0
 
-        def make_env(size=size):
-            return CarilDrivingEnv(town="town_b", route="straight", image_size=(size, size), initial_offset=0.0)
-
-        alone = env_alone(make_env, 600)
-        single, (trial,), single_trial_seconds = closed_loop(policy, pre, post, make_env, [0])
-        batched, _, _ = closed_loop(policy, pre, post, make_env, list(range(10)))
-        env = make_env()
+        world = World(image_size=(size, size), initial_offset=0.0)
+        loaded = LoadedPolicy("untrained", policy, pre, post)
+        alone = env_alone(world, 600)
+        single, (trial,), single_trial_seconds = closed_loop(loaded, world, 1)
+        batched, _, _ = closed_loop(loaded, world, 10)
         start = time.perf_counter()
-        trial_metrics(trial, env.reference_path(), env.route_length, N_POINTS)
+        trial_metrics(trial, N_POINTS)
         metrics = time.perf_counter() - start
         print(
             f"{backbone:9} {size:4d} {alone:10.0f} {single:12.0f} {single / alone:6.2f} {batched:13.0f}"

@@ -40,7 +40,7 @@ def machine() -> str:
 
 
 def bare_loop(config: dict, plan: dict) -> tuple[int, float]:
-    from caril_policy.data.dart import drive, make_env
+    from caril_policy.data.dart import drive, episode_route, make_env
 
     envs = {}
     frames = 0
@@ -48,7 +48,8 @@ def bare_loop(config: dict, plan: dict) -> tuple[int, float]:
     for episode in plan["episodes"]:
         key = (episode["town"], episode["route"])
         if key not in envs:
-            envs[key] = make_env(config, *key, plan["steering_range_rad"])
+            road = episode_route(config, *key, episode.get("scenario_index"))
+            envs[key] = make_env(config, road, plan["steering_range_rad"])
         frames += drive(envs[key], episode["seed"], config)["frames"]
     return frames, time.perf_counter() - started
 

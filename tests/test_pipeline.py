@@ -12,6 +12,7 @@ import pytest
 
 from caril_policy.evaluation import cli as eval_cli
 from caril_policy.evaluation.arms import ARMS, ArmSpec
+from caril_policy.evaluation.readme import update_readme
 from caril_policy.evaluation.rollout import STEP_COLUMNS
 
 BIN = Path(sys.executable).parent
@@ -126,6 +127,21 @@ def test_report_and_figures(pipeline):
         assert (figures / name).stat().st_size > 10_000
         assert f"figures/{name}" in report
     assert len(list(figures.glob("camera_*.gif"))) == len(CONDITIONS)
+
+
+def test_readme_sections_are_generated_from_a_run(pipeline, tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- results:demo:begin -->\nold numbers\n<!-- results:demo:end -->\nrest\n")
+    (pipeline.parent / "timing.json").write_text('{"install": 200, "collect": 30, "prepare": 20, "train": 400, '
+                                                 '"evaluate": 300, "total": 750}')  # fmt: skip
+    update_readme(readme, {"demo": pipeline.parent})
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("rest\n") and "old numbers" not in text
+    assert "| nominal | 3 × 2 |" in text and "caril vs regression" in text and "12.5 min" in text
+    for link in ("docs/demo/departures.png", "docs/demo/scenarios.png"):
+        assert link in text and (tmp_path / link).stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="no <!-- results:experiment:begin -->"):
+        update_readme(readme, {"experiment": pipeline.parent})
 
 
 class SteerLeft:

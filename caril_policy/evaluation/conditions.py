@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from caril_policy.sim.scenarios import Scenario, draw_scenarios, paper_scenarios
 from caril_policy.sim.world import World
 
-DISTURBANCE = {"disturbance_sigma": 0.12, "disturbance_theta": 0.15}
+DISTURBANCE = {"disturbance_sigma": 0.12}  # theta: the world's own
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ CONDITIONS: dict[str, Condition] = {
         Condition(
             "disturbed",
             "training-distribution roads with an OU steering disturbance added to the applied action "
-            "(theta 0.15, sigma 0.12), the same sequence per scenario for every arm",
+            "(sigma 0.12), the same sequence per scenario for every arm",
             "train",
             DISTURBANCE,
         ),

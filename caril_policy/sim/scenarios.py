@@ -12,13 +12,15 @@ Distributions (uniform draws; S = straight [m], turns as (radius [m], arc [deg])
 name        lane width  turns  radius       arc         straights     meaning
 ==========  ==========  =====  ===========  ==========  ============  ====================================
 train       3.0-3.5 m   1-3    20-50 m      45-110 deg  15-50 m       what towns a/b cover; recorded
-held_out    3.5-4.0 m   2-3    12-18 m      60-120 deg  10-30 m       tighter, wider, shorter: never recorded
+held_out    3.5-4.0 m   2-3    14-19 m      60-120 deg  10-30 m       tighter, wider, shorter: never recorded
 ==========  ==========  =====  ===========  ==========  ============  ====================================
 
 Every route starts with a straight of 20-40 m, alternates turn and straight, and ends with a straight.
-A turn's direction is a fair coin, flipped when keeping it would turn the road by more than 150 deg
-in all (so a road never crosses itself). The ``paper`` suite is not random: the three routes of one
-town, ``trials`` episodes each (:func:`paper_scenarios`), as in the paper's Tables IV-VI.
+A turn's direction is a fair coin, flipped when keeping it would turn the road by more than 150 deg in
+all (so a road never crosses itself). A 14 m radius needs about 20 deg of steering at the car's 5 m
+length: the demo's 30 deg steering range keeps every held-out road drivable with room to recover.
+The ``paper`` suite is not random: the three routes of one town, ``trials`` episodes each
+(:func:`paper_scenarios`), as in the paper's Tables IV-VI.
 """
 
 import zlib
@@ -56,7 +58,7 @@ DISTRIBUTIONS: dict[str, ScenarioDistribution] = {
             "tighter curves, wider lanes, shorter straights (never recorded)",
             (3.5, 4.0),
             (2, 3),
-            (12, 18),
+            (14, 19),
             (60, 120),
             (10, 30),
         ),
