@@ -52,6 +52,8 @@ class CarilConfig(PreTrainedConfig):
         correction_samples [10], correction_mode: ``"sampled"`` [paper code] or ``"expected"``.
         correction_seed: Seed of the correction's random generator, re-seeded at every ``reset()``;
             ``None`` uses torch's global generator.
+        correction_temperature: The classifier's probabilities are ``softmax(logits / T)`` [1.0, the paper];
+            ``caril-calibrate`` fits T on a validation set (temperature scaling) and writes it here.
 
     Optimizer preset (used by lerobot-train unless ``--use_policy_training_preset=false``): Adam with
     ``lr = optimizer_lr * optimizer_lr_decay_rate ** (step / optimizer_lr_decay_steps)``
@@ -92,6 +94,7 @@ class CarilConfig(PreTrainedConfig):
     correction_samples: int = 10
     correction_mode: str = "sampled"
     correction_seed: int | None = 0
+    correction_temperature: float = 1.0
 
     optimizer_lr: float = 1e-5
     optimizer_lr_decay_rate: float = 0.96
@@ -118,6 +121,8 @@ class CarilConfig(PreTrainedConfig):
             raise ValueError(f"correction_low_confidence must be in (0, 1], got {self.correction_low_confidence}")
         if self.correction_mode not in CORRECTION_MODES:
             raise ValueError(f"unknown correction_mode {self.correction_mode!r}; choose one of {CORRECTION_MODES}")
+        if not (self.correction_temperature > 0 and self.correction_temperature < float("inf")):
+            raise ValueError(f"correction_temperature must be a positive number, got {self.correction_temperature}")
         if self.correction_samples < 1:
             raise ValueError(f"correction_samples must be at least 1, got {self.correction_samples}")
         if not (self.fc_dims and all(d > 0 for d in self.fc_dims) and self.head_dim > 0):

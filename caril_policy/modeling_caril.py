@@ -129,19 +129,21 @@ class CarilPolicy(PreTrainedPolicy):
         correction: bool | None = None,
         mode: str | None = None,
         generators: list[torch.Generator] | None = None,
+        temperature: float | None = None,
         **kwargs,
     ) -> Tensor:
         """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``.
 
-        ``correction`` and ``mode`` override ``config.correction_enabled`` / ``config.correction_mode``
-        for this call (an evaluator's arm chooses how the policy acts without touching its config);
+        ``correction``, ``mode`` and ``temperature`` override ``config.correction_enabled`` /
+        ``_mode`` / ``_temperature`` for this call (an evaluator's arm chooses how the policy acts
+        without touching its config);
         ``generators`` (one per batch row) replace the policy's own correction generator, so each row
         draws from a stream of its own.
         """
         if self.training:  # dropout off; eval() walks every module, so only call it when needed
             self.eval()
         regression, logits = self.model(batch[self.image_key])
-        probs = logits.softmax(dim=1)
+        probs = (logits / (self.config.correction_temperature if temperature is None else temperature)).softmax(dim=1)
         result = correct_steering(
             regression,
             probs,

@@ -18,8 +18,16 @@ from caril_policy.evaluation.rollout import STEP_COLUMNS
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
 CONDITIONS = ("nominal", "paper")
-ARM_NAMES = ("caril", "caril_expected", "regression")
-EVAL_ARGS = ("--conditions", ",".join(CONDITIONS), "--scenarios", 3, "--trials", 1, "--n-points", 50)
+ARM_NAMES = (
+    "caril",
+    "caril_expected",
+    "regression",
+    "caril_calibrated",
+    "classification_only",
+    "mc_dropout",
+    "ensemble",
+)
+EVAL_ARGS = ("--conditions", ",".join(CONDITIONS), "--scenarios", 3, "--trials", 1, "--n-points", 50, "--mc-passes", 4)
 
 
 def run(command: str, *args) -> subprocess.CompletedProcess:
@@ -54,9 +62,16 @@ def pipeline(tmp_path_factory) -> Path:
             f"--output_dir={work / 'train' / f'seed_{seed}'}",
             f"--seed={seed}", "--steps=4", "--save_freq=2", "--batch_size=16", "--log_freq=2",
         )  # fmt: skip
-    train_dirs = [arg for seed in (1, 2) for arg in ("--train-dir", work / "train" / f"seed_{seed}")]
-    run("caril-eval", *train_dirs, "--output", work / "eval", "--checkpoints", "first,last", *EVAL_ARGS)
+    run("caril-eval", *eval_args(work / "eval"), "--checkpoints", "first,last")
     return work / "eval"
+
+
+def eval_args(output: Path) -> list[str]:
+    """caril-eval's arguments for the pipeline's two runs, every arm, a validation and a shifted set."""
+    work = output.parent
+    runs = [str(arg) for seed in (1, 2) for arg in ("--train-dir", work / "train" / f"seed_{seed}")]
+    sets = ["--val-dataset", str(work / "raw"), "--offline-set", f"held_out={work / 'shifted'}"]
+    return [*runs, *sets, "--arms", ",".join(ARM_NAMES), "--output", str(output), *map(str, EVAL_ARGS)]
 
 
 def train_dirs(pipeline: Path) -> list[str]:
@@ -72,7 +87,8 @@ def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pip
         assert condition["n_scenarios"] == 3 and condition["n_training_runs"] == 2
         for arm in ARM_NAMES:
             stats = condition["arms"][arm]
-            assert stats["n_trials"] == 6 and 0.0 <= stats["departure_rate"] <= 1.0
+            shared = arm == "ensemble"  # one policy made of both runs: driven once
+            assert stats["n_trials"] == (3 if shared else 6) and 0.0 <= stats["departure_rate"] <= 1.0
             low, high = stats["ci95"]
             assert low <= stats["departure_rate"] <= high
             for metric in ("frechet", "dtw", "area", "curve_length", "completion"):
@@ -81,6 +97,8 @@ def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pip
         pair = condition["paired"]["caril__vs__regression"]
         assert {"rescued", "lost", "mcnemar_p", "frechet_difference"} <= set(pair) and pair["n_pairs"] == 6
         assert set(condition["paired"]) >= {"caril__vs__caril_expected", "caril_expected__vs__regression"}
+        ensemble_pair = condition["paired"]["caril__vs__ensemble"]
+        assert ensemble_pair["unit"] == "scenario" and ensemble_pair["n_pairs"] == 3
         # the first versions' keys, as aliases of the CARIL pair
         assert condition["overall"]["with_correction"] == condition["overall"]["caril"]
         assert condition["overall"]["without_correction"] == condition["overall"]["regression"]
@@ -91,6 +109,27 @@ def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pip
     assert 0.0 <= results["classification"]["accuracy"] <= 1.0
     assert len(results["classification"]["confusion_matrix"]) == 11
     assert len(results["classification_spread"]["accuracy"]["runs"]) == 2
+
+
+def test_results_hold_uncertainty_quality_calibration_and_failure_prediction(pipeline):
+    results = json.loads((pipeline / "results.json").read_text())
+    assert set(results["uncertainty"]) == set(results["calibration"]) == {"test", "held_out"}
+    for split, scores in results["uncertainty"].items():
+        assert set(scores) == {"one_minus_max_p", "entropy", "disagreement", "mc_std", "ensemble_std"}, split
+        for entry in scores.values():
+            assert {"auroc", "auprc", "aurc", "risk_coverage"} <= set(entry)
+            assert entry["auroc"] is None or 0.0 <= entry["auroc"] <= 1.0
+        calibration = results["calibration"][split]
+        assert {"ece", "ece_temperature", "nll", "nll_temperature", "brier", "temperature"} <= set(calibration)
+        assert calibration["temperature"] > 0
+    prediction = results["failure_prediction"]
+    assert set(prediction) == set(CONDITIONS)
+    assert "ensemble_std" in prediction["paper"]["ensemble"] and "mc_std" in prediction["paper"]["regression"]
+    for scores in prediction["paper"].values():
+        for entry in scores.values():
+            assert {"auroc_k10", "auroc_k20", "median_lead_s", "departures", "flagged"} <= set(entry)
+    report = (pipeline / "report.md").read_text()
+    assert "Is the confidence any good?" in report and "the best error detector is" in report
 
 
 def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
@@ -109,7 +148,7 @@ def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
 
 def test_the_same_inputs_give_a_byte_identical_results_json(pipeline, tmp_path):
     again = tmp_path / "again"
-    eval_cli.main([*train_dirs(pipeline), "--output", str(again), "--checkpoints", "first,last", *map(str, EVAL_ARGS)])
+    eval_cli.main([*eval_args(again), "--checkpoints", "first,last"])
     assert (again / "results.json").read_bytes() == (pipeline / "results.json").read_bytes()
 
 
@@ -120,9 +159,8 @@ def test_report_and_figures(pipeline):
         assert heading in report
     assert "significant at 0.05" in report or "nothing to test" in report
     figures = pipeline / "figures"
-    expected = ["confusion_matrix.png", "departures.png", "scenarios.png"] + [
-        f"{kind}_{c}.png" for c in CONDITIONS for kind in ("trajectories", "confidence")
-    ]
+    expected = ["confusion_matrix.png", "departures.png", "scenarios.png", "reliability.png", "risk_coverage.png"]
+    expected += ["auroc.png"] + [f"{kind}_{c}.png" for c in CONDITIONS for kind in ("trajectories", "confidence")]
     for name in expected:
         assert (figures / name).stat().st_size > 10_000
         assert f"figures/{name}" in report
@@ -201,3 +239,17 @@ def test_caril_eval_never_overwrites_without_the_flag_nor_anything_but_its_own_o
         eval_cli.main([*train_dirs(pipeline), "--output", str(raw), "--overwrite"])
     assert "not a caril-eval output" in capsys.readouterr().err
     assert (raw / "meta" / "info.json").is_file()
+
+
+@pytest.mark.parametrize(
+    ("arms", "runs", "message"),
+    [
+        ("ensemble", 1, "needs at least two training runs"),
+        ("caril_calibrated", 2, "needs --val-dataset"),
+        ("regression_only", 2, "needs --regression-only-dir"),
+    ],
+)
+def test_arms_name_what_they_need(pipeline, tmp_path, capsys, arms, runs, message):
+    with pytest.raises(SystemExit) as exit_info:
+        eval_cli.main([*train_dirs(pipeline)[: 2 * runs], "--arms", arms, "--output", str(tmp_path / "eval")])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err

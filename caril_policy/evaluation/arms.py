@@ -1,18 +1,20 @@
-"""Arms of the closed-loop experiment: a policy (a loaded checkpoint) plus how it acts.
+"""Arms of the closed-loop experiment: a policy (one checkpoint, or several) plus how it acts.
 
-An arm is one entry of :data:`ARMS`: a name, a sentence for the report, and a builder that turns a
-:class:`LoadedPolicy` into an object with ``begin(stream_seeds)`` (a new batch of trials, one random
-stream per trial) and ``act(observation, rows)`` (steer the active trials ``rows``; the observation
-batch may hold padding after ``len(rows)`` rows, whose outputs are discarded and which must not draw
-from any trial's stream; returns actions and the per-step diagnostics of :data:`DIAGNOSTICS` for
-every row of the batch). The rollout, the metrics and the report
-only ever see arm names; adding an arm is adding an entry here.
+An arm is one entry of :data:`ARMS`: a name, a sentence for the report, and a builder that turns an
+:class:`ArmContext` (this training run's checkpoint and what else the experiment has: every run's
+checkpoint, a fitted temperature, other training configurations) into an object with
+``begin(stream_seeds)`` (a new batch of trials, one random stream per trial) and
+``act(observation, rows)`` (steer the active trials ``rows``; the observation batch may hold padding
+after ``len(rows)`` rows, whose outputs are discarded and which must not draw from any trial's
+stream; returns actions and the per-step :data:`DIAGNOSTICS` for every row of the batch). The rollout,
+the metrics and the report only ever see arm names; adding an arm is adding an entry here.
 
-Arms never change a policy's config: they pass how to act with each ``select_action`` call.
+A ``shared`` arm is one policy for all training runs (the ensemble): it is driven once, not once per run.
+Arms never change a policy's config: they pass how to act with each call.
 """
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -20,14 +22,20 @@ import numpy as np
 import torch
 from lerobot.policies.factory import make_pre_post_processors
 
+from caril_policy.correction import correct_steering
 from caril_policy.modeling_caril import CarilPolicy
-from caril_policy.steering import to_action_units
+from caril_policy.steering import bin_centers, to_action_units
+from caril_policy.uncertainty import ensemble_spread, mc_dropout, single_pass_scores
 
-# Per-step diagnostics every arm reports (NaN where an arm has none), in action units where steering.
+# Per-step diagnostics every arm reports (NaN where an arm has none), in action units where steering;
+# the scores are those of caril_policy.uncertainty.SCORES (model units).
 DIAGNOSTICS = (
     "regression",
     "confidence",
     "entropy",
+    "disagreement",
+    "mc_std",
+    "ensemble_std",
     "case",
     "class_bin",
     "regression_bin",
@@ -36,6 +44,9 @@ DIAGNOSTICS = (
 )
 # Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
 ALIASES = {"with_correction": "caril", "without_correction": "regression"}
+MC_PASSES = 10
+SHARED_RUN = "all_runs"  # the run name of a shared arm's trials
+MC_STREAM = 0x3C  # the MC-dropout masks' stream is derived from the trial's stream seed with this word
 
 
 @dataclass(frozen=True)
@@ -52,6 +63,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
     """A trained policy and its LeRobot processors from a ``pretrained_model`` directory or Hub repo."""
     policy = CarilPolicy.from_pretrained(path)
     policy.to(device)
+    policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
         policy.config,
         pretrained_path=str(path),
@@ -60,52 +72,169 @@ def load_policy(path: str | Path, device: str = "cpu") -> LoadedPolicy:
     return LoadedPolicy(str(path), policy, preprocessor, postprocessor)
 
 
+@dataclass(frozen=True)
+class ArmContext:
+    """What an arm can be built from, for one training run and checkpoint."""
+
+    loaded: LoadedPolicy  # this run's checkpoint
+    runs: tuple[LoadedPolicy, ...] = ()  # every run's checkpoint with the same label
+    temperature: float | None = None  # fitted on the validation set for this checkpoint
+    baselines: dict[str, LoadedPolicy] = field(default_factory=dict)  # other training configurations
+    mc_passes: int = MC_PASSES
+
+
 class Arm(Protocol):
     def begin(self, stream_seeds: list[int]) -> None: ...
 
     def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
 
 
-class CarilArm:
-    """The CARIL network acting with the correction on (``"sampled"`` or ``"expected"``) or off."""
+def _generators(seeds: list[int], device, word: int | None = None) -> list[torch.Generator]:
+    if word is not None:
+        seeds = [int(np.random.SeedSequence([seed, word]).generate_state(1)[0]) for seed in seeds]
+    return [torch.Generator(device=device).manual_seed(seed) for seed in seeds]
 
-    def __init__(self, loaded: LoadedPolicy, correction: bool, mode: str = "sampled"):
-        self.loaded, self.correction, self.mode = loaded, correction, mode
+
+class CarilArm:
+    """The CARIL network through ``select_action``: the correction on (``"sampled"`` / ``"expected"``,
+    at a given temperature) or off; ``steer="class_expectation"`` steers with the classification head's
+    expected bin centre instead. Logs CARIL's scores and, as a monitor, the MC-dropout std (from a
+    stream of its own, so it never changes the action)."""
+
+    def __init__(
+        self,
+        loaded: LoadedPolicy,
+        correction: bool,
+        mode: str = "sampled",
+        temperature: float | None = None,
+        steer: str = "policy",
+        mc_passes: int = MC_PASSES,
+    ):
+        self.loaded, self.correction, self.mode, self.temperature = loaded, correction, mode, temperature
+        self.steer, self.mc_passes = steer, mc_passes
         self.generators: list[torch.Generator] = []
-        self.padding: torch.Generator | None = None
+        self.mc_generators: list[torch.Generator] = []
 
     def begin(self, stream_seeds: list[int]) -> None:
         self.loaded.policy.reset()
         device = self.loaded.policy.bin_edges.device
-        self.generators = [torch.Generator(device=device).manual_seed(seed) for seed in stream_seeds]
+        self.generators = _generators(stream_seeds, device)
+        self.mc_generators = _generators(stream_seeds, device, MC_STREAM)
         self.padding = torch.Generator(device=device).manual_seed(0)
 
     def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        policy = self.loaded.policy
+        policy, scale = self.loaded.policy, self.loaded.policy.config.steering_scale
         batch = self.loaded.preprocessor(observation)
-        generators = [self.generators[r] for r in rows]
-        generators += [self.padding] * (len(batch[policy.image_key]) - len(rows))
-        raw = policy.select_action(batch, correction=self.correction, mode=self.mode, generators=generators)
+        pad = [self.padding] * (len(batch[policy.image_key]) - len(rows))
+        raw = policy.select_action(
+            batch,
+            correction=self.correction,
+            mode=self.mode,
+            temperature=self.temperature,
+            generators=[self.generators[r] for r in rows] + pad,
+        )
+        step = policy.last_step
+        if self.steer == "class_expectation":
+            raw = to_action_units(step.probs @ bin_centers(policy.bin_edges), scale).unsqueeze(1)
         action = self.loaded.postprocessor(raw).numpy()
-        step, scale = policy.last_step, policy.config.steering_scale
-        diagnostics = {
-            "regression": to_action_units(step.regression, scale),
-            "confidence": step.correction.confidence,
-            "entropy": step.correction.entropy,
-            "case": step.correction.case,
-            "class_bin": step.correction.class_bin,
-            "regression_bin": step.correction.regression_bin,
-            "corrected": to_action_units(step.correction.steering, scale),
-        }
-        diagnostics = {key: value.cpu().numpy() for key, value in diagnostics.items()}
-        return action, diagnostics | {"policy_action": action[:, 0]}
+        passes, _ = mc_dropout(
+            policy.model, batch[policy.image_key], self.mc_passes, [self.mc_generators[r] for r in rows] + pad
+        )
+        scores = single_pass_scores(step.regression, step.correction, policy.bin_edges)
+        diagnostics = _diagnostics(step.regression, step.correction, raw[:, 0], scale)
+        diagnostics |= {"disagreement": scores["disagreement"], "mc_std": passes.std(dim=0, correction=0)}
+        return action, _numpy(diagnostics) | {"policy_action": action[:, 0]}
+
+
+class McDropoutArm:
+    """Steers with the mean regression of ``passes`` MC-dropout passes; logs their std."""
+
+    def __init__(self, loaded: LoadedPolicy, passes: int = MC_PASSES):
+        self.loaded, self.passes = loaded, passes
+
+    def begin(self, stream_seeds: list[int]) -> None:
+        device = self.loaded.policy.bin_edges.device
+        self.generators = _generators(stream_seeds, device, MC_STREAM)
+        self.padding = torch.Generator(device=device).manual_seed(0)
+
+    @torch.no_grad()
+    def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        policy = self.loaded.policy
+        images = self.loaded.preprocessor(observation)[policy.image_key]
+        pad = [self.padding] * (len(images) - len(rows))
+        regressions, probs = mc_dropout(policy.model, images, self.passes, [self.generators[r] for r in rows] + pad)
+        mean, std = ensemble_spread(regressions)
+        return _from_mean(self.loaded, mean, probs.mean(dim=0), {"mc_std": std})
+
+
+class EnsembleArm:
+    """Steers with the mean regression of several training runs' networks; logs their std."""
+
+    def __init__(self, members: tuple[LoadedPolicy, ...]):
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 training runs, got {len(members)}")
+        self.members = members
+
+    def begin(self, stream_seeds: list[int]) -> None:
+        pass
+
+    @torch.no_grad()
+    def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        outputs = []
+        for member in self.members:
+            images = member.preprocessor(observation)[member.policy.image_key]
+            regression, logits = member.policy.model(images)
+            outputs.append((regression, logits.softmax(dim=1)))
+        mean, std = ensemble_spread(torch.stack([r for r, _ in outputs]))
+        probs = torch.stack([p for _, p in outputs]).mean(dim=0)
+        return _from_mean(self.members[0], mean, probs, {"ensemble_std": std})
+
+
+def _from_mean(loaded: LoadedPolicy, mean: torch.Tensor, probs: torch.Tensor, extra: dict) -> tuple:
+    """Action and diagnostics of an arm that steers with ``mean`` (model units); the correction's
+    diagnostics are computed on (mean, probs) but not applied."""
+    policy = loaded.policy
+    scale = policy.config.steering_scale
+    correction = correct_steering(mean, probs, policy.bin_edges, tau=policy.config.correction_tau, mode="expected")
+    raw = to_action_units(mean, scale).unsqueeze(1)
+    action = loaded.postprocessor(raw).numpy()
+    scores = single_pass_scores(mean, correction, policy.bin_edges)
+    diagnostics = _diagnostics(mean, correction, raw[:, 0], scale) | {"disagreement": scores["disagreement"]} | extra
+    return action, _numpy(diagnostics) | {"policy_action": action[:, 0]}
+
+
+def _diagnostics(regression, correction, steered, scale: float) -> dict:
+    return {
+        "regression": to_action_units(regression, scale),
+        "confidence": correction.confidence,
+        "entropy": correction.entropy,
+        "case": correction.case,
+        "class_bin": correction.class_bin,
+        "regression_bin": correction.regression_bin,
+        "corrected": steered,
+    }
+
+
+def _numpy(values: dict) -> dict[str, np.ndarray]:
+    """Every diagnostic as a numpy array, NaN columns for the scores an arm does not compute."""
+    batch = len(values["regression"])
+    arrays = {key: value.detach().cpu().numpy() for key, value in values.items()}
+    return {key: arrays.get(key, np.full(batch, np.nan)) for key in DIAGNOSTICS if key != "policy_action"}
 
 
 @dataclass(frozen=True)
 class ArmSpec:
     name: str
     description: str
-    build: Callable[[LoadedPolicy], Arm]
+    build: Callable[[ArmContext], Arm]
+    shared: bool = False  # one policy for all training runs: driven once
+    needs: str | None = None  # "temperature", "ensemble" or a baseline's name: checked before any work
+
+
+def _needs_temperature(context: ArmContext) -> float:
+    if context.temperature is None:
+        raise ValueError("the caril_calibrated arm needs a fitted temperature (pass --val-dataset)")
+    return context.temperature
 
 
 ARMS: dict[str, ArmSpec] = {
@@ -114,17 +243,46 @@ ARMS: dict[str, ArmSpec] = {
         ArmSpec(
             "caril",
             "CARIL: regression corrected by the classifier's confidence (Algorithm 1, sampled as the paper's code)",
-            lambda loaded: CarilArm(loaded, correction=True, mode="sampled"),
+            lambda c: CarilArm(c.loaded, correction=True, mode="sampled", mc_passes=c.mc_passes),
         ),
         ArmSpec(
             "caril_expected",
             "CARIL with each case's expectation (bin centre in case 2, the regression in cases 3 and 4)",
-            lambda loaded: CarilArm(loaded, correction=True, mode="expected"),
+            lambda c: CarilArm(c.loaded, correction=True, mode="expected", mc_passes=c.mc_passes),
         ),
         ArmSpec(
             "regression",
             "the same network's regression head alone (correction off)",
-            lambda loaded: CarilArm(loaded, correction=False),
+            lambda c: CarilArm(c.loaded, correction=False, mc_passes=c.mc_passes),
+        ),
+        ArmSpec(
+            "caril_calibrated",
+            "CARIL with the classifier's temperature fitted on the validation set (temperature scaling)",
+            lambda c: CarilArm(c.loaded, correction=True, temperature=_needs_temperature(c), mc_passes=c.mc_passes),
+            needs="temperature",
+        ),
+        ArmSpec(
+            "classification_only",
+            "steering from the classification head alone: the expected bin centre",
+            lambda c: CarilArm(c.loaded, correction=False, steer="class_expectation", mc_passes=c.mc_passes),
+        ),
+        ArmSpec(
+            "mc_dropout",
+            f"the mean regression of {MC_PASSES} MC-dropout passes of the same network",
+            lambda c: McDropoutArm(c.loaded, c.mc_passes),
+        ),
+        ArmSpec(
+            "ensemble",
+            "the mean regression of every training run's network (one deep ensemble for all runs)",
+            lambda c: EnsembleArm(c.runs),
+            shared=True,
+            needs="ensemble",
+        ),
+        ArmSpec(
+            "regression_only",
+            "a network trained with the classification loss weight 0 (its own training runs), regression",
+            lambda c: CarilArm(c.baselines["regression_only"], correction=False, mc_passes=c.mc_passes),
+            needs="regression_only",
         ),
     )
 }

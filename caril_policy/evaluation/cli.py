@@ -17,16 +17,18 @@ import time
 from pathlib import Path
 
 import pandas as pd
+from tqdm import tqdm
 
 from caril_policy.cli_support import UsageError, parse_and_validate
 from caril_policy.configuration_caril import CarilConfig
-from caril_policy.evaluation.arms import ARMS, DEFAULT_ARMS, check_arms, load_policy
+from caril_policy.evaluation.arms import ARMS, DEFAULT_ARMS, MC_PASSES, SHARED_RUN, ArmContext, check_arms, load_policy
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
-from caril_policy.evaluation.experiment import Protocol, condition_results, run_checkpoint
+from caril_policy.evaluation.experiment import Protocol, condition_results, run_arm
 from caril_policy.evaluation.figures import write_figures
-from caril_policy.evaluation.offline_metrics import offline_metrics, predict_dataset, run_spread
+from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
 from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
+from caril_policy.evaluation.uncertainty_quality import failure_prediction, offline_quality, predict_frames, thresholds
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.roads import TOWNS
 from caril_policy.sim.scenarios import DISTRIBUTIONS
@@ -55,6 +57,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoints", default="last", choices=CHECKPOINT_CHOICES, help="which checkpoints of each --train-dir"
     )
     source.add_argument("--test-dataset", type=Path, help="prepared test split (default: beside the training split)")
+    source.add_argument(
+        "--val-dataset",
+        type=Path,
+        help="labelled in-distribution frames (e.g. caril-collect --scenarios train --seed 1): temperature "
+        "scaling and the score thresholds are fitted on it",
+    )
+    source.add_argument(
+        "--offline-set",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="a labelled shifted test set for the offline uncertainty metrics (repeatable), e.g. held_out=DIR",
+    )
+    source.add_argument(
+        "--regression-only-dir",
+        type=Path,
+        action="append",
+        default=[],
+        help="a lerobot-train run with --policy.classification_loss_weight=0 (repeatable, one per run, in the "
+        "order of --train-dir), for the regression_only arm",
+    )
+    source.add_argument("--mc-passes", type=int, default=MC_PASSES, help="MC-dropout passes")
     source.add_argument(
         "--arms", default=",".join(DEFAULT_ARMS), help=f"comma-separated, from {list(ARMS)} (default: %(default)s)"
     )
@@ -165,6 +189,25 @@ def validate(args) -> dict:
     if args.output.exists() and not (args.output / "results.json").is_file():
         raise UsageError(f"{args.output} is not a caril-eval output (no results.json); --overwrite only replaces those")
     runs = resolve_runs(args)
+    if args.mc_passes < 2:
+        raise UsageError(f"--mc-passes must be at least 2, got {args.mc_passes}")
+    baselines = _baseline_runs(args, runs)
+    offline_sets = _offline_sets(args)
+    for arm in arms:
+        missing = {
+            "temperature": args.val_dataset is None,
+            "ensemble": len(runs) < 2,
+            "regression_only": not baselines,
+        }.get(arm.needs, False)
+        if missing:
+            raise UsageError(
+                f"the {arm.name} arm needs "
+                + {
+                    "temperature": "--val-dataset",
+                    "ensemble": "at least two training runs",
+                    "regression_only": "--regression-only-dir",
+                }[arm.needs]
+            )
     paths = [path for checkpoints in runs.values() for path in checkpoints.values()]
     worlds = {trained_world(CarilConfig.from_pretrained(p)) for p in paths}
     if len(worlds) > 1:
@@ -183,49 +226,126 @@ def validate(args) -> dict:
         paper_trials=args.trials,
         n_points=args.n_points,
     )
-    return {"runs": runs, "protocol": protocol, "test_root": test_root}
+    for name, root in {"--val-dataset": args.val_dataset, **offline_sets}.items():
+        if root is not None and not (root / "meta" / "info.json").is_file():
+            raise UsageError(f"{name}: no LeRobot dataset at {root}")
+    return {
+        "runs": runs,
+        "protocol": protocol,
+        "test_root": test_root,
+        "val_root": args.val_dataset,
+        "offline_sets": offline_sets,
+        "baselines": baselines,
+    }
+
+
+def _offline_sets(args) -> dict[str, Path]:
+    sets = {}
+    for item in args.offline_set:
+        name, _, directory = item.partition("=")
+        if not name or not directory or name in ("test", *sets):
+            raise UsageError(f"--offline-set wants NAME=DIR with a new name other than 'test', got {item!r}")
+        sets[name] = Path(directory)
+    return sets
+
+
+def _baseline_runs(args, runs: dict) -> dict[str, dict[str, str]]:
+    """Run name -> checkpoint label -> path of the regression-only runs, aligned with ``runs``."""
+    if not args.regression_only_dir:
+        return {}
+    if len(args.regression_only_dir) != len(runs):
+        raise UsageError(
+            f"give one --regression-only-dir per training run ({len(runs)}), got {len(args.regression_only_dir)}"
+        )
+    labels = list(next(iter(runs.values())))
+    baselines = {}
+    for run, directory in zip(runs, args.regression_only_dir, strict=True):
+        checkpoints = _train_dir_checkpoints(directory, args.checkpoints)
+        if list(checkpoints) != labels:
+            raise UsageError(f"{directory} has checkpoints {list(checkpoints)}, the CARIL runs {labels}")
+        baselines[run] = checkpoints
+    return baselines
+
+
+def _dataset(root: Path):
+    from lerobot.datasets import LeRobotDataset
+
+    return LeRobotDataset(repo_id=f"local/{root.name}", root=root)
+
+
+def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) -> dict:
+    """Offline metrics and every arm's closed-loop trials for one checkpoint label of every run."""
+    protocol: Protocol = plan["protocol"]
+    loaded = {run: load_policy(paths[label], args.device) for run, paths in plan["runs"].items()}
+    baselines = {run: load_policy(paths[label], args.device) for run, paths in plan["baselines"].items()}
+    sets = {"test": _dataset(plan["test_root"])} | {name: _dataset(root) for name, root in plan["offline_sets"].items()}
+    frames = {
+        run: {name: predict_frames(policy, data, args.mc_passes) for name, data in sets.items()}
+        for run, policy in loaded.items()
+    }
+    validation = (
+        {run: predict_frames(policy, _dataset(plan["val_root"]), args.mc_passes) for run, policy in loaded.items()}
+        if plan["val_root"] is not None
+        else None
+    )
+    config = next(iter(loaded.values())).policy.config
+    quality = offline_quality(frames, validation, bin_width=2.0 / config.num_bins)
+    classification = {
+        run: offline_metrics(f["test"], policy.policy.config.num_bins, policy.policy.config.steering_scale)
+        for (run, f), policy in zip(frames.items(), loaded.values(), strict=True)
+    }
+    members = tuple(loaded.values())
+    jobs = [
+        (index, run, arm)
+        for arm in protocol.arms
+        for index, run in ([(len(loaded), SHARED_RUN)] if ARMS[arm].shared else enumerate(loaded))
+    ]
+    rows, steps, kept = [], [], {}
+    for index, run, arm in tqdm(jobs, desc=f"closed loop {label}", unit="arm x run"):
+        source = next(iter(loaded)) if run == SHARED_RUN else run
+        context = ArmContext(
+            loaded[source],
+            runs=members,
+            temperature=quality["temperature"][source] if validation else None,
+            baselines={"regression_only": baselines[source]} if baselines else {},
+            mc_passes=args.mc_passes,
+        )
+        new_rows, new_steps, new_kept = run_arm(
+            (index, run), label, arm, context, protocol, output / "trials", keep and source == next(iter(loaded))
+        )
+        rows, steps, kept = rows + new_rows, steps + new_steps, kept | new_kept
+    frame = pd.DataFrame(rows)
+    limits = thresholds(validation) | ({SHARED_RUN: thresholds(validation)[next(iter(loaded))]} if validation else {})
+    return {
+        "rows": frame,
+        "kept": kept,
+        "tau": config.correction_tau,
+        "results": {
+            "classification": classification,
+            "classification_spread": run_spread(classification),
+            "calibration": quality["calibration"],
+            "uncertainty": quality["uncertainty"],
+            "temperature": quality["temperature"],
+            "failure_prediction": failure_prediction(pd.concat(steps, ignore_index=True), limits),
+            "conditions": {
+                c.name: condition_results(frame[frame["condition"] == c.name], protocol.arms, c)
+                for c in protocol.conditions
+            },
+        },
+    }
 
 
 def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
-    from lerobot.datasets import LeRobotDataset
-
     output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
     started = time.perf_counter()
-    test_set = LeRobotDataset(repo_id=f"local/{plan['test_root'].name}", root=plan["test_root"])
     protocol: Protocol = plan["protocol"]
-    rows, classification, kept = [], {}, {}
-    for run_index, (run_name, checkpoints) in enumerate(plan["runs"].items()):
-        for label, path in checkpoints.items():
-            loaded = load_policy(path, args.device)
-            config = loaded.policy.config
-            predictions = predict_dataset(loaded.policy, loaded.preprocessor, test_set)
-            classification.setdefault(label, {})[run_name] = offline_metrics(
-                predictions, config.num_bins, config.steering_scale
-            )
-            keep = run_index == 0
-            new_rows, trials = run_checkpoint((run_index, run_name), label, loaded, protocol, output / "trials", keep)
-            rows += new_rows
-            if keep:
-                kept[label] = trials
-    frame = pd.DataFrame(rows)
-    frame.to_csv(output / "trials.csv", index=False)
     labels = list(next(iter(plan["runs"].values())))
-    checkpoints = {
-        label: {
-            "classification": classification[label],
-            "classification_spread": run_spread(classification[label]),
-            "conditions": {
-                c.name: condition_results(
-                    frame[(frame["checkpoint"] == label) & (frame["condition"] == c.name)], protocol.arms, c
-                )
-                for c in protocol.conditions
-            },
-        }
-        for label in labels
-    }
+    evaluated = {label: evaluate_checkpoint(label, plan, args, output, keep=label == labels[-1]) for label in labels}
+    pd.concat([e["rows"] for e in evaluated.values()], ignore_index=True).to_csv(output / "trials.csv", index=False)
+    checkpoints = {label: e["results"] for label, e in evaluated.items()}
     final = checkpoints[labels[-1]]
     headline = next((c.name for c in protocol.conditions if c.suite == "paper"), protocol.conditions[0].name)
     first_run = next(iter(plan["runs"]))
@@ -233,9 +353,13 @@ def run(args, plan: dict) -> dict:
         "setup": {
             "runs": plan["runs"],
             "n_training_runs": len(plan["runs"]),
+            "regression_only_runs": plan["baselines"],
             "checkpoints": labels,
             "final_checkpoint": labels[-1],
             "test_dataset": str(plan["test_root"]),
+            "val_dataset": None if plan["val_root"] is None else str(plan["val_root"]),
+            "offline_sets": {name: str(root) for name, root in plan["offline_sets"].items()},
+            "mc_passes": args.mc_passes,
             "world": protocol.world.to_dict(),
             "scenarios_per_condition": protocol.scenarios,
             "paper_suite": {"town": protocol.paper_town, "trials_per_route": protocol.paper_trials},
@@ -248,13 +372,13 @@ def run(args, plan: dict) -> dict:
         "arms": {name: ARMS[name].description for name in protocol.arms},
         "n_training_runs": len(plan["runs"]),
         "classification": final["classification"][first_run],
-        "classification_spread": final["classification_spread"],
+        **{k: final[k] for k in ("classification_spread", "calibration", "uncertainty", "failure_prediction")},
         **{k: final["conditions"][headline][k] for k in ("routes", "overall", "paired")},
         "conditions": final["conditions"],
         "checkpoints": checkpoints,
     }
-    tau = loaded.policy.config.correction_tau
-    figures = write_figures(results, kept[labels[-1]], protocol, tau, output / "figures")
+    last = evaluated[labels[-1]]
+    figures = write_figures(results, last["kept"], protocol, last["tau"], output / "figures")
     (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
     write_report(results, figures, output / "report.md")
     if args.output.exists():

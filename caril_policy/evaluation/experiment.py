@@ -11,14 +11,19 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
-from caril_policy.evaluation.arms import ARMS, LoadedPolicy, aliased
+from caril_policy.evaluation.arms import ARMS, ArmContext, aliased
 from caril_policy.evaluation.conditions import Condition
 from caril_policy.evaluation.rollout import Trial, run_trials
 from caril_policy.evaluation.route_metrics import SHAPE_METRICS, driving_metrics, route_similarity, trim_at_goal
-from caril_policy.evaluation.statistics import hierarchical_bootstrap, paired_departures, wilson_interval
+from caril_policy.evaluation.statistics import (
+    exact_mcnemar,
+    hierarchical_bootstrap,
+    paired_departures,
+    wilson_interval,
+)
 from caril_policy.sim import Scenario, World, route_from_spec
+from caril_policy.uncertainty import SCORES
 
 DRIVING_METRICS = (
     "mean_abs_lateral",
@@ -82,38 +87,41 @@ def trial_reference(trial: Trial) -> np.ndarray:
     return route_from_spec(trial.scenario.route).centre_line
 
 
-def run_checkpoint(
-    run: tuple[int, str], checkpoint: str, loaded: LoadedPolicy, protocol: Protocol, logs_dir: Path, keep: bool
-) -> tuple[list[dict], dict]:
-    """Every arm on every condition for one loaded checkpoint of training run ``run`` (index, name): a
-    row of metrics per trial, and (``keep``) the trials per (condition, arm) for the figures."""
+def run_arm(
+    run: tuple[int, str],
+    checkpoint: str,
+    arm_name: str,
+    context: ArmContext,
+    protocol: Protocol,
+    logs_dir: Path,
+    keep: bool,
+) -> tuple[list[dict], list[pd.DataFrame], dict]:
+    """One arm on every condition for one training run (index, name) and checkpoint: a row of metrics
+    per trial, the per-step scores of every trial (for failure prediction), and (``keep``) the trials
+    per (condition, arm) for the figures."""
     run_index, run_name = run
-    rows, kept = [], {}
-    jobs = [(c, a) for c in protocol.conditions for a in protocol.arms]
-    for condition, arm_name in tqdm(jobs, desc=f"closed loop {run_name} {checkpoint}", unit="batch"):
+    rows, steps, kept = [], [], {}
+    for condition in protocol.conditions:
         scenarios = protocol.condition_scenarios(condition)
         seeds = [stream_seed(s, arm_name, run_index) for s in scenarios]
-        arm = ARMS[arm_name].build(loaded)
-        trials = run_trials(
-            arm, scenarios, condition.world(protocol.world), seeds, record_frames_of=0 if keep else None
-        )
+        arm = ARMS[arm_name].build(context)
+        world = condition.world(protocol.world)
+        trials = run_trials(arm, scenarios, world, seeds, record_frames_of=0 if keep else None)
         for trial, seed in zip(trials, seeds, strict=True):
             scenario = trial.scenario
             log = logs_dir / run_name / checkpoint / condition.name / arm_name / f"{scenario.key}.csv"
             log.parent.mkdir(parents=True, exist_ok=True)
             trial.steps.to_csv(log, index=False)
+            key = {"run": run_name, "condition": condition.name, "arm": arm_name, "scenario": scenario.key}
             rows.append(
-                {
-                    "run": run_name,
+                key
+                | {
                     "run_index": run_index,
                     "checkpoint": checkpoint,
-                    "condition": condition.name,
                     "suite": scenario.suite,
-                    "scenario": scenario.key,
                     "route": scenario.route.name,
                     "route_type": scenario.route_type,
                     "lane_width": scenario.route.lane_width,
-                    "arm": arm_name,
                     "seed": scenario.seed,
                     "stream_seed": seed,
                 }
@@ -122,9 +130,19 @@ def run_checkpoint(
                 | {"final_progress": trial.final_progress, "final_lateral_offset": trial.final_lateral_offset}
                 | {"log": log.relative_to(logs_dir.parent).as_posix()}  # relative to the output directory
             )
+            steps.append(step_scores(trial, key | {"checkpoint": checkpoint}, world.policy_frequency))
         if keep:
             kept[(condition.name, arm_name)] = trials
-    return rows, kept
+    return rows, steps, kept
+
+
+def step_scores(trial: Trial, key: dict, fps: int) -> pd.DataFrame:
+    """The trial's uncertainty scores per step with the steps left until it departed (inf: never)."""
+    log = trial.steps
+    scores = {name: (1.0 - log["confidence"] if name == "one_minus_max_p" else log[name]).to_numpy() for name in SCORES}
+    left = (len(log) - log["step"].to_numpy()) if trial.off_road else np.full(len(log), np.inf)
+    scores = {name: values for name, values in scores.items() if not np.isnan(values).all()}  # the arm's own
+    return pd.DataFrame({**key, "step": log["step"].to_numpy(), "steps_to_departure": left, "fps": fps, **scores})
 
 
 def _mean_std(values: pd.Series, prefix: str) -> dict:
@@ -172,11 +190,32 @@ def arm_statistics(trials: pd.DataFrame) -> dict:
 
 def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
     """Arm ``a`` against arm ``b`` on the same (run, scenario) pairs: rescued / lost departures with
-    McNemar's p, and the paired Fréchet difference (a - b) with its bootstrap interval."""
+    McNemar's p, and the paired Fréchet difference (a - b) with its bootstrap interval.
+
+    When one arm is shared by all runs (driven once, e.g. the ensemble), the pairs are the scenarios:
+    each arm's departures and Fréchet are averaged over its runs per scenario, ``rescued`` / ``lost``
+    count the scenarios where b / a departs more often, and McNemar's binomial becomes the sign test."""
+    left, right = trials[trials["arm"] == a], trials[trials["arm"] == b]
+    if left["run"].nunique() != right["run"].nunique() or set(left["run"]) != set(right["run"]):
+        left, right = (side.groupby("scenario")[["departure", "frechet"]].mean() for side in (left, right))
+        right = right.reindex(left.index)
+        rescued, lost = (
+            int((right["departure"] > left["departure"]).sum()),
+            int((left["departure"] > right["departure"]).sum()),
+        )
+        difference = (left["frechet"] - right["frechet"]).rename("difference").reset_index().assign(run="all")
+        outcome = {
+            "unit": "scenario",
+            "n_pairs": len(left),
+            "rescued": rescued,
+            "lost": lost,
+            "ties": len(left) - rescued - lost,
+            "mcnemar_p": exact_mcnemar(rescued, lost),
+        }
+        return outcome | {"frechet_difference": hierarchical_bootstrap(difference, "difference")}
     index = ["run", "scenario"]
-    left = trials[trials["arm"] == a].set_index(index).sort_index()
-    right = trials[trials["arm"] == b].set_index(index).sort_index()
-    outcome = paired_departures(left["departure"], right["departure"].reindex(left.index))
+    left, right = left.set_index(index).sort_index(), right.set_index(index).sort_index()
+    outcome = {"unit": "run x scenario"} | paired_departures(left["departure"], right["departure"].reindex(left.index))
     difference = (left["frechet"] - right["frechet"].reindex(left.index)).rename("difference").reset_index()
     return outcome | {"frechet_difference": hierarchical_bootstrap(difference, "difference")}
 

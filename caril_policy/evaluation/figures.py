@@ -4,9 +4,12 @@ from pathlib import Path
 
 from caril_policy.evaluation.experiment import Protocol
 from caril_policy.evaluation.plots import (
+    plot_auroc,
     plot_confidence,
     plot_confusion_matrix,
     plot_departures,
+    plot_reliability,
+    plot_risk_coverage,
     plot_scenario_grid,
     plot_trajectories,
     write_camera_gif,
@@ -19,7 +22,8 @@ TRAJECTORY_PANELS = 3  # roads per condition in the trajectory figure
 def write_figures(
     results: dict, trials: dict[tuple[str, str], list[Trial]], protocol: Protocol, tau: float, directory: Path
 ) -> dict[str, Path]:
-    """Departures with intervals, the scenario grid, the confusion matrix, and per condition the
+    """Departures with intervals, the scenario grid, the confusion matrix, reliability, risk-coverage and
+    AUROC of the uncertainty scores, and per condition the
     trajectories on its first roads (every arm), confidence along the first arm's trials and a GIF."""
     final = results["setup"]["final_checkpoint"]
     figures = {
@@ -30,6 +34,9 @@ def write_figures(
         "confusion_matrix": plot_confusion_matrix(
             results["classification"]["confusion_matrix"], directory / "confusion_matrix.png"
         ),
+        "reliability": plot_reliability(results["calibration"], directory / "reliability.png"),
+        "risk_coverage": plot_risk_coverage(results["uncertainty"], directory / "risk_coverage.png"),
+        "auroc": plot_auroc(results["uncertainty"], directory / "auroc.png"),
     }
     first_arm = protocol.arms[0]
     for condition in protocol.conditions:

@@ -106,6 +106,74 @@ def plot_scenario_grid(suites: dict[str, list[Scenario]], path: Path, per_suite:
     return _save(fig, path)
 
 
+def plot_reliability(calibration: dict, path: Path) -> Path:
+    """Reliability diagrams of the first training run, one panel per split: accuracy against mean
+    confidence per confidence bin, before and after temperature scaling (the diagonal is calibrated)."""
+    fig = Figure(figsize=(3.6 * len(calibration), 3.6))
+    axes = fig.subplots(1, len(calibration), squeeze=False)[0]
+    for ax, (split, c) in zip(axes, calibration.items(), strict=True):
+        first = next(iter(c["runs"].values()))
+        ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":")
+        for key, color, label in (("before", "tab:red", "T = 1"), ("after", "tab:blue", f"T = {c['temperature']:.2f}")):
+            curve = first[key]["reliability"]
+            ax.plot(
+                curve["confidence"],
+                curve["accuracy"],
+                "o-",
+                color=color,
+                ms=3,
+                label=f"{label}, ECE {first[key]['ece']:.3f}",
+            )
+        ax.set_title(split)
+        ax.set_xlabel("confidence (max p)")
+        ax.set_ylabel("accuracy")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=7)
+    fig.suptitle("reliability of the classification head (first training run)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_risk_coverage(uncertainty: dict, path: Path) -> Path:
+    """Risk-coverage curves of every score, one panel per split (mean over training runs)."""
+    fig = Figure(figsize=(3.8 * len(uncertainty), 3.6))
+    axes = fig.subplots(1, len(uncertainty), squeeze=False)[0]
+    for ax, (split, scores) in zip(axes, uncertainty.items(), strict=True):
+        for score, entry in scores.items():
+            curve = entry["risk_coverage"]
+            ax.plot(np.linspace(0, 1, len(curve)), curve, label=f"{score} (AURC {entry['aurc']:.3f})")
+        ax.set_title(split)
+        ax.set_xlabel("coverage (share of frames kept, most confident first)")
+        ax.set_ylabel("mean |regression error| of kept frames")
+        ax.legend(fontsize=6)
+    fig.suptitle("risk-coverage: lower is better")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_auroc(uncertainty: dict, path: Path) -> Path:
+    """AUROC of each score at flagging an error above one bin, per split, with the interval over runs."""
+    splits = list(uncertainty)
+    scores = list(dict.fromkeys(score for split in splits for score in uncertainty[split]))
+    fig = Figure(figsize=(1.5 + 1.6 * len(splits), 3.8))
+    ax = fig.subplots()
+    width = 0.8 / len(scores)
+    for i, score in enumerate(scores):
+        entries = [uncertainty[split].get(score) or {"auroc": None} for split in splits]
+        values = np.array([np.nan if e["auroc"] is None else e["auroc"] for e in entries])
+        intervals = np.array([e.get("auroc_ci95") or [v, v] for e, v in zip(entries, values, strict=True)], float)
+        x = np.arange(len(splits)) + (i - (len(scores) - 1) / 2) * width
+        ax.bar(x, values, width, label=score, yerr=np.abs(intervals.T - values), capsize=2, error_kw={"lw": 0.8})
+    ax.axhline(0.5, color="black", lw=0.8, ls=":")
+    ax.set_xticks(np.arange(len(splits)), splits)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("AUROC, error > one bin")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_confidence(trials: dict[str, Trial], tau: float, title: str, path: Path) -> Path:
     """Per panel: confidence and entropy along one trial, the step's correction case as coloured dots, and
     the lateral offset."""

@@ -113,7 +113,7 @@ def runs_table(conditions: dict, arms: list[str]) -> list[str]:
     ]
     for name, condition in conditions.items():
         for run, by_arm in condition["runs"].items():
-            cells = [f"{by_arm[arm]['departures']}/{by_arm[arm]['n_trials']}" for arm in arms]
+            cells = [f"{by_arm[arm]['departures']}/{by_arm[arm]['n_trials']}" if arm in by_arm else "–" for arm in arms]
             lines.append(f"| {name} | {run} | " + " | ".join(cells) + " |")
     return lines
 
@@ -171,6 +171,88 @@ def distributions_table(distributions: dict) -> list[str]:
     return lines
 
 
+CARIL_SCORES = ("one_minus_max_p", "entropy", "disagreement")  # the scores CARIL's own network gives
+BASELINE_SCORES = ("mc_dropout", "mc_std"), ("ensemble", "ensemble_std")
+
+
+def calibration_table(calibration: dict) -> list[str]:
+    lines = [
+        "| split | T (fitted on validation) | ECE | ECE after T | NLL | NLL after T | Brier | Brier after T |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for split, c in calibration.items():
+        cells = [c[k] for k in ("temperature", "ece", "ece_temperature", "nll", "nll_temperature", "brier")]
+        lines.append(f"| {split} | " + " | ".join(_number(v) for v in [*cells, c["brier_temperature"]]) + " |")
+    return lines
+
+
+def _score_interval(entry: dict, key: str) -> str:
+    return _interval({"mean": entry[key], "ci95": entry.get(f"{key}_ci95")})
+
+
+def uncertainty_table(uncertainty: dict) -> list[str]:
+    lines = [
+        "| split | score | AUROC | AUPRC | AURC | frames with error > 1 bin |",
+        "|---|---|---|---|---|---|",
+    ]
+    for split, scores in uncertainty.items():
+        for score, e in scores.items():
+            lines.append(
+                f"| {split} | {score} | {_score_interval(e, 'auroc')} | {_score_interval(e, 'auprc')} | "
+                f"{_score_interval(e, 'aurc')} | {100 * e['error_rate']:.1f}% |"
+            )
+    return lines
+
+
+def _overlaps(a: dict, b: dict) -> bool:
+    ia, ib = a.get("auroc_ci95") or [a["auroc"]] * 2, b.get("auroc_ci95") or [b["auroc"]] * 2
+    return ia[0] <= ib[1] and ib[0] <= ia[1]
+
+
+def uncertainty_findings(uncertainty: dict) -> list[str]:
+    """Per split: the best score by AUROC, and CARIL's best score against MC-dropout and the ensemble."""
+    lines = []
+    for split, scores in uncertainty.items():
+        ranked = sorted((s for s in scores if scores[s]["auroc"] is not None), key=lambda s: -scores[s]["auroc"])
+        if not ranked:
+            lines.append(f"- **{split}**: no frame (or every frame) has an error above one bin; AUROC is undefined.")
+            continue
+        best = ranked[0]
+        text = f"- **{split}**: the best error detector is {best} (AUROC {_score_interval(scores[best], 'auroc')})"
+        caril = [s for s in ranked if s in CARIL_SCORES]
+        if caril:
+            own = caril[0]
+            for name, score in BASELINE_SCORES:
+                if score not in scores or scores[score]["auroc"] is None:
+                    continue
+                other = scores[score]
+                if _overlaps(scores[own], other):
+                    verdict = "the intervals overlap: no measurable difference"
+                else:
+                    verdict = "CARIL's is better" if scores[own]["auroc"] > other["auroc"] else f"{name} is better"
+                text += (
+                    f"; CARIL's best, {own} ({_score_interval(scores[own], 'auroc')}), against {name} "
+                    f"({_score_interval(other, 'auroc')}): {verdict}"
+                )
+        lines.append(text + ".")
+    return lines
+
+
+def failure_table(prediction: dict) -> list[str]:
+    lines = [
+        "| condition | arm | score | AUROC, off the lane in 10 steps | 20 steps | flagged / departed | lead [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for condition, by_arm in prediction.items():
+        for arm, scores in by_arm.items():
+            for score, e in scores.items():
+                lines.append(
+                    f"| {condition} | {arm} | {score} | {_number(e['auroc_k10'])} | {_number(e['auroc_k20'])} | "
+                    f"{e['flagged']}/{e['departures']} | {_number(e['median_lead_s'])} |"
+                )
+    return lines
+
+
 def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
     """Markdown report: setup, findings, departures, paired tests, runs, shapes, Tables III-VI, figures."""
     setup, arms = results["setup"], list(results["arms"])
@@ -221,6 +303,30 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
         *shape_table(conditions, arms),
         "",
+        "## Is the confidence any good?",
+        "",
+        "Calibration of the classification head (ECE over 15 confidence bins, NLL, multiclass Brier), before "
+        "and after temperature scaling fitted on the validation set; mean over training runs:",
+        "",
+        *calibration_table(results["calibration"]),
+        "",
+        "Error detection: how well each score (higher = less confident) flags frames whose regression error "
+        "exceeds one bin width; AUROC / AUPRC / AURC (area under the risk-coverage curve, mean absolute error "
+        "of the kept frames; lower is better) with a 95% Student-t interval over training runs (the ensemble "
+        "is one model: no interval).",
+        "",
+        *uncertainty_findings(results["uncertainty"]),
+        "",
+        *uncertainty_table(results["uncertainty"]),
+        "",
+        *[f"![{key}]({rel[key]})" for key in ("reliability", "risk_coverage", "auroc")],
+        "",
+        "Does low confidence come before trouble? Per step of every trial: AUROC of the score for the car "
+        "leaving the lane within the next k steps, and the median time between the first step whose score "
+        "exceeds its threshold (its 90th percentile on the validation set) and the departure:",
+        "",
+        *failure_table(results["failure_prediction"]),
+        "",
         f"## Classification head on the test split, `{final}` of {next(iter(setup['runs']))} (paper Table III)",
         "",
         *_classification(results["classification"]),
@@ -246,7 +352,7 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
     ]
     for key, link in rel.items():
-        if key not in ("confusion_matrix", "departures", "scenarios"):
+        if key not in ("confusion_matrix", "departures", "scenarios", "reliability", "risk_coverage", "auroc"):
             lines += [f"![{key}]({link})", ""]
     lines += ["All numbers: `results.json`; one row per trial: `trials.csv`; per-step logs: `trials/`.", ""]
     path.write_text("\n".join(lines))

@@ -85,3 +85,14 @@ def paired_departures(a: pd.Series, b: pd.Series) -> dict:
         "neither_departed": int((~a & ~b).sum()),
         "mcnemar_p": exact_mcnemar(rescued, lost),
     }
+
+
+def t_interval(values: list[float], confidence: float = CONFIDENCE) -> list[float] | None:
+    """Student-t interval of the mean of a few values (training runs); ``None`` for fewer than two."""
+    values = np.asarray([v for v in values if v is not None], dtype=float)
+    if len(values) < 2:
+        return None
+    if values.std() == 0:
+        return [float(values.mean())] * 2
+    low, high = stats.t.interval(confidence, len(values) - 1, loc=values.mean(), scale=stats.sem(values))
+    return [float(low), float(high)]
