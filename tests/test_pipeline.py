@@ -188,7 +188,7 @@ class SteerLeft:
     def begin(self, stream_seeds):
         pass
 
-    def act(self, observation, rows):
+    def act(self, observation, rows, expert):
         batch = len(next(iter(observation.values())))
         diagnostics = {key: np.full(batch, np.nan) for key in ("regression", "confidence", "entropy", "corrected")}
         diagnostics |= {key: np.zeros(batch, dtype=int) for key in ("case", "class_bin", "regression_bin")}

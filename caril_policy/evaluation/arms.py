@@ -4,9 +4,10 @@ An arm is one entry of :data:`ARMS`: a name, a sentence for the report, and a bu
 :class:`ArmContext` (this training run's checkpoint and what else the experiment has: every run's
 checkpoint, a fitted temperature, other training configurations) into an object with
 ``begin(stream_seeds)`` (a new batch of trials, one random stream per trial) and
-``act(observation, rows)`` (steer the active trials ``rows``; the observation batch may hold padding
-after ``len(rows)`` rows, whose outputs are discarded and which must not draw from any trial's
-stream; returns actions and the per-step :data:`DIAGNOSTICS` for every row of the batch). The rollout,
+``act(observation, rows, expert)`` (steer the active trials ``rows``; ``expert`` holds the world's
+expert (safety driver) action for every row; the observation batch may hold padding after
+``len(rows)`` rows, whose outputs are discarded and which must not draw from any trial's stream;
+returns actions and the per-step :data:`DIAGNOSTICS` for every row of the batch). The rollout,
 the metrics and the report only ever see arm names; adding an arm is adding an entry here.
 
 A ``shared`` arm is one policy for all training runs (the ensemble): it is driven once, not once per run.
@@ -23,6 +24,7 @@ import torch
 from lerobot.policies.factory import make_pre_post_processors
 
 from caril_policy.correction import correct_steering
+from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
 from caril_policy.modeling_caril import CarilPolicy
 from caril_policy.steering import bin_centers, to_action_units
 from caril_policy.uncertainty import ensemble_spread, mc_dropout, single_pass_scores
@@ -41,6 +43,7 @@ DIAGNOSTICS = (
     "regression_bin",
     "corrected",
     "policy_action",
+    "expert_driving",
 )
 # Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
 ALIASES = {"with_correction": "caril", "without_correction": "regression"}
@@ -81,12 +84,16 @@ class ArmContext:
     temperature: float | None = None  # fitted on the validation set for this checkpoint
     baselines: dict[str, LoadedPolicy] = field(default_factory=dict)  # other training configurations
     mc_passes: int = MC_PASSES
+    validation: dict[str, np.ndarray] | None = None  # each score on the validation frames (hand-over thresholds)
+    hold: int = DEFAULT_HOLD  # hand-over hold time [steps]
 
 
 class Arm(Protocol):
     def begin(self, stream_seeds: list[int]) -> None: ...
 
-    def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
+    def act(
+        self, observation: dict, rows: list[int], expert: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
 
 
 def _generators(seeds: list[int], device, word: int | None = None) -> list[torch.Generator]:
@@ -122,7 +129,7 @@ class CarilArm:
         self.mc_generators = _generators(stream_seeds, device, MC_STREAM)
         self.padding = torch.Generator(device=device).manual_seed(0)
 
-    def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def act(self, observation: dict, rows: list[int], expert: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         policy, scale = self.loaded.policy, self.loaded.policy.config.steering_scale
         batch = self.loaded.preprocessor(observation)
         pad = [self.padding] * (len(batch[policy.image_key]) - len(rows))
@@ -158,7 +165,7 @@ class McDropoutArm:
         self.padding = torch.Generator(device=device).manual_seed(0)
 
     @torch.no_grad()
-    def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def act(self, observation: dict, rows: list[int], expert: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         policy = self.loaded.policy
         images = self.loaded.preprocessor(observation)[policy.image_key]
         pad = [self.padding] * (len(images) - len(rows))
@@ -179,7 +186,7 @@ class EnsembleArm:
         pass
 
     @torch.no_grad()
-    def act(self, observation: dict, rows: list[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def act(self, observation: dict, rows: list[int], expert: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         outputs = []
         for member in self.members:
             images = member.preprocessor(observation)[member.policy.image_key]
@@ -219,6 +226,7 @@ def _numpy(values: dict) -> dict[str, np.ndarray]:
     """Every diagnostic as a numpy array, NaN columns for the scores an arm does not compute."""
     batch = len(values["regression"])
     arrays = {key: value.detach().cpu().numpy() for key, value in values.items()}
+    arrays.setdefault("expert_driving", np.zeros(batch))
     return {key: arrays.get(key, np.full(batch, np.nan)) for key in DIAGNOSTICS if key != "policy_action"}
 
 
@@ -228,7 +236,7 @@ class ArmSpec:
     description: str
     build: Callable[[ArmContext], Arm]
     shared: bool = False  # one policy for all training runs: driven once
-    needs: str | None = None  # "temperature", "ensemble" or a baseline's name: checked before any work
+    needs: str | None = None  # "validation", "ensemble" or a baseline's name: checked before any work
 
 
 def _needs_temperature(context: ArmContext) -> float:
@@ -259,7 +267,7 @@ ARMS: dict[str, ArmSpec] = {
             "caril_calibrated",
             "CARIL with the classifier's temperature fitted on the validation set (temperature scaling)",
             lambda c: CarilArm(c.loaded, correction=True, temperature=_needs_temperature(c), mc_passes=c.mc_passes),
-            needs="temperature",
+            needs="validation",
         ),
         ArmSpec(
             "classification_only",
@@ -287,15 +295,55 @@ ARMS: dict[str, ArmSpec] = {
     )
 }
 DEFAULT_ARMS = ("caril", "caril_expected", "regression")
+HANDOVER = "handover"
+HANDOVER_SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std", "ensemble_std", RANDOM_SCORE)
+
+
+def handover_name(score: str, rate: float) -> str:
+    return f"{HANDOVER}:{score}:{rate:g}"
+
+
+def _handover_spec(name: str) -> ArmSpec:
+    """``handover:<score>:<rate>``: the regression arm (the ensemble for ``ensemble_std``) with the expert
+    taking over above the score's threshold for the target ``rate`` on the validation frames."""
+    try:
+        _, score, rate_text = name.split(":")
+        rate = float(rate_text)
+    except ValueError:
+        raise ValueError(f"a hand-over arm is named handover:<score>:<rate>, got {name!r}") from None
+    if score not in HANDOVER_SCORES:
+        raise ValueError(f"unknown hand-over score {score!r} in {name!r}; choose from {list(HANDOVER_SCORES)}")
+    if not 0.0 < rate < 1.0:
+        raise ValueError(f"the target intervention rate in {name!r} must be in (0, 1)")
+
+    def build(c: ArmContext) -> Arm:
+        base = EnsembleArm(c.runs) if score == "ensemble_std" else CarilArm(c.loaded, False, mc_passes=c.mc_passes)
+        if score == RANDOM_SCORE:
+            threshold = 1.0 - rate
+        elif c.validation is None:
+            raise ValueError(f"the {name} arm needs a validation set for its threshold (pass --val-dataset)")
+        else:
+            threshold = threshold_for_rate(c.validation[score], rate)
+        return HandoverArm(base, score, threshold, c.hold)
+
+    description = f"the expert drives (at least the hold time) when {score} exceeds its threshold for {rate:g}"
+    needs = "ensemble" if score == "ensemble_std" else None if score == RANDOM_SCORE else "validation"
+    return ArmSpec(name, description + " of the validation frames", build, shared=score == "ensemble_std", needs=needs)
+
+
+def arm_spec(name: str) -> ArmSpec:
+    """The entry of :data:`ARMS`, or a hand-over arm ``handover:<score>:<rate>``."""
+    if name in ARMS:
+        return ARMS[name]
+    if name.startswith(HANDOVER + ":"):
+        return _handover_spec(name)
+    raise ValueError(f"unknown arm {name!r}; choose from {list(ARMS)} or handover:<score>:<rate>")
 
 
 def check_arms(names: list[str]) -> list[ArmSpec]:
-    unknown = [name for name in names if name not in ARMS]
-    if unknown:
-        raise ValueError(f"unknown arm(s) {unknown}; choose from {list(ARMS)}")
     if len(set(names)) != len(names):
         raise ValueError(f"an arm is named twice in {names}")
-    return [ARMS[name] for name in names]
+    return [arm_spec(name) for name in names]
 
 
 def aliased(by_arm: dict[str, Any]) -> dict[str, Any]:

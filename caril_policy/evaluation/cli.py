@@ -21,14 +21,33 @@ from tqdm import tqdm
 
 from caril_policy.cli_support import UsageError, parse_and_validate
 from caril_policy.configuration_caril import CarilConfig
-from caril_policy.evaluation.arms import ARMS, DEFAULT_ARMS, MC_PASSES, SHARED_RUN, ArmContext, check_arms, load_policy
+from caril_policy.evaluation.arms import (
+    ARMS,
+    DEFAULT_ARMS,
+    HANDOVER,
+    HANDOVER_SCORES,
+    MC_PASSES,
+    SHARED_RUN,
+    ArmContext,
+    arm_spec,
+    check_arms,
+    handover_name,
+    load_policy,
+)
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
 from caril_policy.evaluation.experiment import Protocol, condition_results, run_arm
 from caril_policy.evaluation.figures import write_figures
+from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE
 from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
 from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
-from caril_policy.evaluation.uncertainty_quality import failure_prediction, offline_quality, predict_frames, thresholds
+from caril_policy.evaluation.uncertainty_quality import (
+    ensemble_frames,
+    failure_prediction,
+    offline_quality,
+    predict_frames,
+    thresholds,
+)
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.roads import TOWNS
 from caril_policy.sim.scenarios import DISTRIBUTIONS
@@ -79,6 +98,18 @@ def build_parser() -> argparse.ArgumentParser:
         "order of --train-dir), for the regression_only arm",
     )
     source.add_argument("--mc-passes", type=int, default=MC_PASSES, help="MC-dropout passes")
+    handover = parser.add_argument_group("hand-over to the expert (arms handover:<score>:<rate>)")
+    handover.add_argument(
+        "--handover-scores",
+        default="",
+        help=f"comma-separated scores from {[s for s in HANDOVER_SCORES if s != RANDOM_SCORE]}; adds a hand-over arm "
+        "per score and rate, and the random baseline at the same rates (needs --val-dataset)",
+    )
+    handover.add_argument("--handover-rates", default="0.05,0.1,0.2", help="target intervention rates")
+    handover.add_argument("--handover-hold", type=int, default=DEFAULT_HOLD, help="steps the expert drives at least")
+    handover.add_argument(
+        "--handover-conditions", default="held_out", help="conditions the hand-over arms run in (comma-separated)"
+    )
     source.add_argument(
         "--arms", default=",".join(DEFAULT_ARMS), help=f"comma-separated, from {list(ARMS)} (default: %(default)s)"
     )
@@ -179,9 +210,14 @@ def validate(args) -> dict:
         raise UsageError(f"unknown town {args.town!r}; valid choices: {', '.join(TOWNS)}")
     try:
         conditions = check_conditions(_split(args.conditions))
-        arms = check_arms(_split(args.arms))
+        arms = check_arms(_split(args.arms) + handover_arms(args))
+        handover_conditions = tuple(c.name for c in check_conditions(_split(args.handover_conditions)))
     except ValueError as error:
         raise UsageError(str(error)) from error
+    if args.handover_hold < 1:
+        raise UsageError(f"--handover-hold must be at least 1, got {args.handover_hold}")
+    if set(handover_conditions) - {c.name for c in conditions}:
+        raise UsageError(f"--handover-conditions {list(handover_conditions)} must be among --conditions")
     if not conditions or not arms:
         raise UsageError("--conditions and --arms must name at least one each")
     if args.output.exists() and not args.overwrite:
@@ -195,7 +231,7 @@ def validate(args) -> dict:
     offline_sets = _offline_sets(args)
     for arm in arms:
         missing = {
-            "temperature": args.val_dataset is None,
+            "validation": args.val_dataset is None,
             "ensemble": len(runs) < 2,
             "regression_only": not baselines,
         }.get(arm.needs, False)
@@ -203,7 +239,7 @@ def validate(args) -> dict:
             raise UsageError(
                 f"the {arm.name} arm needs "
                 + {
-                    "temperature": "--val-dataset",
+                    "validation": "--val-dataset",
                     "ensemble": "at least two training runs",
                     "regression_only": "--regression-only-dir",
                 }[arm.needs]
@@ -225,6 +261,7 @@ def validate(args) -> dict:
         paper_town=args.town,
         paper_trials=args.trials,
         n_points=args.n_points,
+        arm_conditions={arm.name: handover_conditions for arm in arms if arm.name.startswith(HANDOVER + ":")},
     )
     for name, root in {"--val-dataset": args.val_dataset, **offline_sets}.items():
         if root is not None and not (root / "meta" / "info.json").is_file():
@@ -237,6 +274,18 @@ def validate(args) -> dict:
         "offline_sets": offline_sets,
         "baselines": baselines,
     }
+
+
+def handover_arms(args) -> list[str]:
+    """The hand-over arms of ``--handover-scores`` x ``--handover-rates``, plus the random baseline."""
+    scores = _split(args.handover_scores)
+    if not scores:
+        return []
+    try:
+        rates = [float(rate) for rate in _split(args.handover_rates)]
+    except ValueError:
+        raise UsageError(f"--handover-rates must be numbers, got {args.handover_rates!r}") from None
+    return [handover_name(score, rate) for score in [*scores, RANDOM_SCORE] for rate in rates]
 
 
 def _offline_sets(args) -> dict[str, Path]:
@@ -295,10 +344,16 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
         for (run, f), policy in zip(frames.items(), loaded.values(), strict=True)
     }
     members = tuple(loaded.values())
+    validation_scores = None
+    if validation:
+        ensemble = (
+            {"ensemble_std": ensemble_frames(list(validation.values()))["ensemble_std"]} if len(loaded) > 1 else {}
+        )
+        validation_scores = {run: frames | ensemble for run, frames in validation.items()}
     jobs = [
         (index, run, arm)
         for arm in protocol.arms
-        for index, run in ([(len(loaded), SHARED_RUN)] if ARMS[arm].shared else enumerate(loaded))
+        for index, run in ([(len(loaded), SHARED_RUN)] if arm_spec(arm).shared else enumerate(loaded))
     ]
     rows, steps, kept = [], [], {}
     for index, run, arm in tqdm(jobs, desc=f"closed loop {label}", unit="arm x run"):
@@ -309,6 +364,8 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
             temperature=quality["temperature"][source] if validation else None,
             baselines={"regression_only": baselines[source]} if baselines else {},
             mc_passes=args.mc_passes,
+            validation=validation_scores[source] if validation_scores else None,
+            hold=args.handover_hold,
         )
         new_rows, new_steps, new_kept = run_arm(
             (index, run), label, arm, context, protocol, output / "trials", keep and source == next(iter(loaded))
@@ -349,6 +406,9 @@ def run(args, plan: dict) -> dict:
     final = checkpoints[labels[-1]]
     headline = next((c.name for c in protocol.conditions if c.suite == "paper"), protocol.conditions[0].name)
     first_run = next(iter(plan["runs"]))
+    handover_condition = next(
+        (c.name for c in protocol.conditions if any(protocol.runs_in(a, c) for a in protocol.arm_conditions)), None
+    )
     results = {
         "setup": {
             "runs": plan["runs"],
@@ -366,14 +426,17 @@ def run(args, plan: dict) -> dict:
             "seed": protocol.seed,
             "conditions": {c.name: c.description for c in protocol.conditions},
             "headline_condition": headline,
+            "handover_condition": handover_condition,
+            "handover_hold_steps": args.handover_hold,
             "n_points": protocol.n_points,
             "distributions": {name: vars(d) for name, d in DISTRIBUTIONS.items()},
         },
-        "arms": {name: ARMS[name].description for name in protocol.arms},
+        "arms": {name: arm_spec(name).description for name in protocol.arms},
         "n_training_runs": len(plan["runs"]),
         "classification": final["classification"][first_run],
         **{k: final[k] for k in ("classification_spread", "calibration", "uncertainty", "failure_prediction")},
         **{k: final["conditions"][headline][k] for k in ("routes", "overall", "paired")},
+        "handover": final["conditions"][handover_condition]["handover"] if handover_condition else {},
         "conditions": final["conditions"],
         "checkpoints": checkpoints,
     }

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from caril_policy.evaluation.arms import ARMS, ArmContext, aliased
+from caril_policy.evaluation.arms import HANDOVER, ArmContext, aliased, arm_spec
 from caril_policy.evaluation.conditions import Condition
+from caril_policy.evaluation.handover import RANDOM_SCORE, handover_metrics
 from caril_policy.evaluation.rollout import Trial, run_trials
 from caril_policy.evaluation.route_metrics import SHAPE_METRICS, driving_metrics, route_similarity, trim_at_goal
 from caril_policy.evaluation.statistics import (
@@ -36,8 +37,9 @@ DRIVING_METRICS = (
     "case3_share",
     "case4_share",
 )
+HANDOVER_METRICS = ("interventions_per_km", "expert_share", "time_between_interventions")
 # Means with intervals per arm and condition (shape metrics also over completed trials only).
-INTERVAL_METRICS = ("completion", "mean_abs_lateral", *SHAPE_METRICS)
+INTERVAL_METRICS = ("completion", "mean_abs_lateral", *SHAPE_METRICS, *HANDOVER_METRICS)
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,12 @@ class Protocol:
     paper_town: str
     paper_trials: int
     n_points: int
+    arm_conditions: dict[str, tuple[str, ...]] | None = None  # conditions an arm runs in (default: all)
+
+    def runs_in(self, arm: str, condition: Condition) -> bool:
+        return (
+            self.arm_conditions is None or arm not in self.arm_conditions or condition.name in self.arm_conditions[arm]
+        )
 
     def condition_scenarios(self, condition: Condition) -> list[Scenario]:
         return condition.scenarios(self.scenarios, self.seed, self.paper_town, self.paper_trials)
@@ -63,8 +71,8 @@ def stream_seed(scenario: Scenario, arm: str, run: int) -> int:
     return int(np.random.SeedSequence(words).generate_state(1, dtype=np.uint32)[0])
 
 
-def trial_metrics(trial: Trial, n_points: int) -> dict:
-    """Shape metrics of the goal-trimmed trajectory and the driving metrics of one trial."""
+def trial_metrics(trial: Trial, n_points: int, fps: int) -> dict:
+    """Shape metrics of the goal-trimmed trajectory, the driving and the hand-over metrics of one trial."""
     steps = trial.steps
     reference = trial_reference(trial)
     trajectory = trim_at_goal(trial.trajectory(), trial.progress(), trial.route_length)
@@ -77,6 +85,7 @@ def trial_metrics(trial: Trial, n_points: int) -> dict:
             trial.off_road,
             min(trial.final_progress / trial.route_length, 1.0),
         ),
+        **handover_metrics(steps["expert_driving"].to_numpy(), trial.progress(), fps),
         "completed": trial.goal_reached and not trial.off_road,
         "steps": len(steps),
     }
@@ -101,10 +110,10 @@ def run_arm(
     per (condition, arm) for the figures."""
     run_index, run_name = run
     rows, steps, kept = [], [], {}
-    for condition in protocol.conditions:
+    for condition in (c for c in protocol.conditions if protocol.runs_in(arm_name, c)):
         scenarios = protocol.condition_scenarios(condition)
         seeds = [stream_seed(s, arm_name, run_index) for s in scenarios]
-        arm = ARMS[arm_name].build(context)
+        arm = arm_spec(arm_name).build(context)
         world = condition.world(protocol.world)
         trials = run_trials(arm, scenarios, world, seeds, record_frames_of=0 if keep else None)
         for trial, seed in zip(trials, seeds, strict=True):
@@ -125,7 +134,7 @@ def run_arm(
                     "seed": scenario.seed,
                     "stream_seed": seed,
                 }
-                | trial_metrics(trial, protocol.n_points)
+                | trial_metrics(trial, protocol.n_points, world.policy_frequency)
                 | {"final_x": trial.final_position[0], "final_y": trial.final_position[1]}
                 | {"final_progress": trial.final_progress, "final_lateral_offset": trial.final_lateral_offset}
                 | {"log": log.relative_to(logs_dir.parent).as_posix()}  # relative to the output directory
@@ -234,18 +243,46 @@ def per_run(trials: pd.DataFrame) -> dict:
     return table
 
 
+def compared(a: str, b: str) -> bool:
+    """Which pairs of arms are compared: all but hand-over arms, which are compared with the regression
+    arm they fall back from and with the random hand-over at the same rate."""
+    handover = [name.split(":") for name in (a, b) if name.startswith(HANDOVER + ":")]
+    if not handover:
+        return True
+    if len(handover) == 1:
+        return "regression" in (a, b)
+    (_, score_a, rate_a), (_, score_b, rate_b) = handover
+    return rate_a == rate_b and RANDOM_SCORE in (score_a, score_b)
+
+
+def handover_curves(by_arm: dict[str, dict]) -> dict:
+    """``score -> rate -> {interventions_per_km, expert_share, departure_rate, ci95, ...}`` of the
+    hand-over arms of one condition."""
+    curves: dict = {}
+    for name, stats in by_arm.items():
+        if name.startswith(HANDOVER + ":"):
+            _, score, rate = name.split(":")
+            keys = ("departure_rate", "ci95", "departures", "n_trials", *HANDOVER_METRICS)
+            curves.setdefault(score, {})[rate] = {key: stats[key] for key in keys}
+    return curves
+
+
 def condition_results(trials: pd.DataFrame, arms: tuple[str, ...], condition: Condition) -> dict:
     """Everything about one condition of one checkpoint: per arm (with intervals and old-style
-    summaries per route type), every pair of arms, and every training run."""
+    summaries per route type), the compared pairs of arms, every training run and the hand-over curves."""
+    arms = tuple(arm for arm in arms if (trials["arm"] == arm).any())
     by_arm = {arm: trials[trials["arm"] == arm] for arm in arms}
-    paired = {f"{a}__vs__{b}": paired_arms(trials, a, b) for i, a in enumerate(arms) for b in arms[i + 1 :]}
+    paired = {
+        f"{a}__vs__{b}": paired_arms(trials, a, b) for i, a in enumerate(arms) for b in arms[i + 1 :] if compared(a, b)
+    }
     legacy = paired.get("caril__vs__regression")
+    statistics = {arm: arm_statistics(group) for arm, group in by_arm.items()}
     return {
         "description": condition.description,
         "suite": condition.suite,
         "n_scenarios": int(trials["scenario"].nunique()),
         "n_training_runs": int(trials["run"].nunique()),
-        "arms": {arm: arm_statistics(group) for arm, group in by_arm.items()},
+        "arms": statistics,
         "routes": {
             route: aliased({arm: summarize(group[group["arm"] == arm]) for arm in arms})
             for route, group in trials.groupby("route_type", sort=False)
@@ -254,4 +291,5 @@ def condition_results(trials: pd.DataFrame, arms: tuple[str, ...], condition: Co
         "paired": paired
         | ({k: legacy[k] for k in ("rescued", "lost", "both_departed", "neither_departed")} if legacy else {}),
         "runs": per_run(trials),
+        "handover": handover_curves(statistics),
     }

@@ -2,12 +2,14 @@
 
 from pathlib import Path
 
+from caril_policy.evaluation.arms import HANDOVER
 from caril_policy.evaluation.experiment import Protocol
 from caril_policy.evaluation.plots import (
     plot_auroc,
     plot_confidence,
     plot_confusion_matrix,
     plot_departures,
+    plot_handover,
     plot_reliability,
     plot_risk_coverage,
     plot_scenario_grid,
@@ -38,10 +40,13 @@ def write_figures(
         "risk_coverage": plot_risk_coverage(results["uncertainty"], directory / "risk_coverage.png"),
         "auroc": plot_auroc(results["uncertainty"], directory / "auroc.png"),
     }
+    if results["handover"]:
+        condition = results["setup"]["handover_condition"]
+        figures["handover"] = plot_handover(results["handover"], condition, directory / "handover.png")
     first_arm = protocol.arms[0]
     for condition in protocol.conditions:
         panels: dict[str, dict[str, list[Trial]]] = {}
-        for arm in protocol.arms:
+        for arm in (a for a in protocol.arms if (condition.name, a) in trials and not a.startswith(HANDOVER + ":")):
             for trial in trials[(condition.name, arm)]:
                 name = trial.scenario.route.name
                 if name in panels or len(panels) < TRAJECTORY_PANELS:

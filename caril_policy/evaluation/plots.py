@@ -66,9 +66,10 @@ def plot_departures(conditions: dict[str, dict], arms: list[str], path: Path) ->
     fig = Figure(figsize=(1.6 + 1.4 * len(conditions), 4))
     ax = fig.subplots()
     width = 0.8 / len(arms)
+    missing = {"departure_rate": np.nan, "ci95": [np.nan, np.nan]}  # an arm that did not run in a condition
     for i, arm in enumerate(arms):
-        rates = np.array([c["arms"][arm]["departure_rate"] for c in conditions.values()])
-        intervals = np.array([c["arms"][arm]["ci95"] for c in conditions.values()])
+        rates = np.array([c["arms"].get(arm, missing)["departure_rate"] for c in conditions.values()])
+        intervals = np.array([c["arms"].get(arm, missing)["ci95"] for c in conditions.values()])
         x = np.arange(len(conditions)) + (i - (len(arms) - 1) / 2) * width
         errors = np.abs(intervals.T - rates)
         ax.bar(x, rates, width, color=colors[arm], label=arm, yerr=errors, capsize=3, error_kw={"lw": 1})
@@ -170,6 +171,26 @@ def plot_auroc(uncertainty: dict, path: Path) -> Path:
     ax.set_ylim(0, 1)
     ax.set_ylabel("AUROC, error > one bin")
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_handover(curves: dict, condition: str, path: Path) -> Path:
+    """Departure rate (95% Wilson interval) against the share of the distance the expert drove, one
+    curve per hand-over score over its target rates; the random hand-over dashed."""
+    fig = Figure(figsize=(5.5, 4))
+    ax = fig.subplots()
+    for score, by_rate in curves.items():
+        entries = [by_rate[rate] for rate in sorted(by_rate, key=float)]
+        x = [e["expert_share"]["mean"] or 0.0 for e in entries]
+        y = np.array([e["departure_rate"] for e in entries])
+        errors = np.abs(np.array([e["ci95"] for e in entries]).T - y)
+        ax.errorbar(x, y, yerr=errors, marker="o", capsize=3, ls="--" if score == "random" else "-", label=score)
+    ax.set_xlabel("share of the distance the expert drove")
+    ax.set_ylabel("departure rate (95% Wilson interval)")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    ax.set_title(f"hand-over trade-off, {condition}")
     fig.tight_layout()
     return _save(fig, path)
 

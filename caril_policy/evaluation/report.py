@@ -6,6 +6,8 @@ the words about significance come from the intervals and p-values, never typed b
 
 from pathlib import Path
 
+import numpy as np
+
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
 ALPHA = 0.05
 
@@ -34,7 +36,7 @@ def _rate(arm: dict) -> str:
 def departures_table(conditions: dict, arms: list[str]) -> list[str]:
     lines = ["| condition | scenarios × runs | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
     for name, condition in conditions.items():
-        cells = [_rate(condition["arms"][arm]) for arm in arms]
+        cells = [_rate(condition["arms"][arm]) if arm in condition["arms"] else "–" for arm in arms]
         lines.append(
             f"| {name} | {condition['n_scenarios']} × {condition['n_training_runs']} | " + " | ".join(cells) + " |"
         )
@@ -97,7 +99,7 @@ def shape_table(conditions: dict, arms: list[str]) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for name, condition in conditions.items():
-        for arm in arms:
+        for arm in (arm for arm in arms if arm in condition["arms"]):
             s = condition["arms"][arm]
             lines.append(
                 f"| {name} | {arm} | {_interval(s['completion'])} | {_interval(s['mean_abs_lateral'])} | "
@@ -153,7 +155,7 @@ def paper_tables(condition: dict, arms: list[str]) -> list[str]:
     lines = [header, "|---|---|" + "---|" * (len(SHAPE_LABELS) + 1)]
     rows = [*condition["routes"].items(), ("**overall**", condition["overall"])]
     for route, by_arm in rows:
-        for arm in arms:
+        for arm in (arm for arm in arms if arm in by_arm):
             s = by_arm[arm]
             cells = [f"{_number(s[f'{k}_mean'])} ({_number(s[f'{k}_std'])})" for k in SHAPE_LABELS]
             lines.append(f"| {route} | {arm} | " + " | ".join(cells) + f" | {s['departures']}/{s['n_runs']} |")
@@ -253,6 +255,75 @@ def failure_table(prediction: dict) -> list[str]:
     return lines
 
 
+def handover_table(curves: dict) -> list[str]:
+    lines = [
+        "| score | target rate | interventions / km | expert share of distance | s between hand-overs | departures |",
+        "|---|---|---|---|---|---|",
+    ]
+    for score, by_rate in curves.items():
+        for rate, e in by_rate.items():
+            lines.append(
+                f"| {score} | {rate} | {_interval(e['interventions_per_km'])} | {_interval(e['expert_share'], True)} | "
+                f"{_interval(e['time_between_interventions'])} | {_rate(e)} |"
+            )
+    return lines
+
+
+def handover_findings(condition: str, curves: dict, paired: dict) -> list[str]:
+    """Which score buys the most safety per intervention: mean departure rate over the target rates and
+    the expert share it took, and each score against the random hand-over at the same rate."""
+    if not curves:
+        return []
+    summary = {
+        score: (
+            float(np.mean([e["departure_rate"] for e in by_rate.values()])),
+            float(np.mean([e["expert_share"]["mean"] or 0.0 for e in by_rate.values()])),
+        )
+        for score, by_rate in curves.items()
+    }
+    best = min(summary, key=lambda score: summary[score])
+    lines = [
+        f"- **{condition}**: over the target rates, the fewest departures come with {best} (mean departure rate "
+        f"{100 * summary[best][0]:.0f}% with the expert driving {100 * summary[best][1]:.0f}% of the distance); "
+        + "; ".join(f"{s}: {100 * d:.0f}% at {100 * e:.0f}%" for s, (d, e) in summary.items() if s != best)
+        + "."
+    ]
+    for key, pair in paired.items():
+        if "__vs__" not in key or not key.startswith("handover:"):
+            continue
+        a, b = key.split("__vs__")
+        if not b.startswith("handover:random:"):
+            continue
+        significant = "significant" if pair["mcnemar_p"] < ALPHA else "not significant"
+        lines.append(
+            f"- {a} vs {b}: rescued {pair['rescued']}, lost {pair['lost']} (McNemar p = {pair['mcnemar_p']:.3g}, "
+            f"{significant} at {ALPHA})."
+        )
+    return lines
+
+
+def _handover_section(results: dict, rel: dict) -> list[str]:
+    condition = results["setup"].get("handover_condition")
+    if not condition:
+        return []
+    curves = results["handover"]
+    return [
+        f"## Hand-over to the expert, condition `{condition}`",
+        "",
+        f"When a score exceeds its threshold (set so that a target rate of the validation frames would trigger), "
+        f"the expert drives for at least {results['setup']['handover_hold_steps']} steps, then hands back to the "
+        "regression arm; `random` triggers at random at the same rates. Means with 95% bootstrap intervals "
+        "(runs, then scenarios):",
+        "",
+        *handover_findings(condition, curves, results["conditions"][condition]["paired"]),
+        "",
+        *handover_table(curves),
+        "",
+        f"![handover]({rel['handover']})",
+        "",
+    ]
+
+
 def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
     """Markdown report: setup, findings, departures, paired tests, runs, shapes, Tables III-VI, figures."""
     setup, arms = results["setup"], list(results["arms"])
@@ -327,6 +398,7 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
         *failure_table(results["failure_prediction"]),
         "",
+        *_handover_section(results, rel),
         f"## Classification head on the test split, `{final}` of {next(iter(setup['runs']))} (paper Table III)",
         "",
         *_classification(results["classification"]),
@@ -352,7 +424,8 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
     ]
     for key, link in rel.items():
-        if key not in ("confusion_matrix", "departures", "scenarios", "reliability", "risk_coverage", "auroc"):
+        shown = ("confusion_matrix", "departures", "scenarios", "reliability", "risk_coverage", "auroc", "handover")
+        if key not in shown:
             lines += [f"![{key}]({link})", ""]
     lines += ["All numbers: `results.json`; one row per trial: `trials.csv`; per-step logs: `trials/`.", ""]
     path.write_text("\n".join(lines))

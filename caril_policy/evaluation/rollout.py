@@ -55,15 +55,17 @@ class Trial:
         return np.append(self.steps["lateral_offset"].to_numpy(), self.final_lateral_offset)
 
 
-def _act_in_chunks(arm: Arm, images: list[np.ndarray], camera: str, rows: list[int]):
+def _act_in_chunks(arm: Arm, images: list[np.ndarray], expert: list[float], camera: str, rows: list[int]):
     """``arm.act`` on chunks of exactly ``CHUNK`` images (the last one padded with copies of its first
     image): a network's output for a row can change in the last bits with the batch size on CPU, so a
     fixed size makes each trial's result independent of how many others run beside it."""
     actions, diagnostics = [], []
     for start in range(0, len(rows), CHUNK):
-        chunk = images[start : start + CHUNK]
-        pixels = np.stack(chunk + [chunk[0]] * (CHUNK - len(chunk)))
-        action, diagnostic = arm.act(preprocess_observation({"pixels": {camera: pixels}}), rows[start : start + CHUNK])
+        chunk, pad = images[start : start + CHUNK], CHUNK - len(images[start : start + CHUNK])
+        pixels = np.stack(chunk + [chunk[0]] * pad)
+        labels = np.array(expert[start : start + CHUNK] + [0.0] * pad, dtype=np.float32)
+        observation = preprocess_observation({"pixels": {camera: pixels}})
+        action, diagnostic = arm.act(observation, rows[start : start + CHUNK], labels)
         actions.append(action[: len(chunk)])
         diagnostics.append({key: value[: len(chunk)] for key, value in diagnostic.items()})
     return np.concatenate(actions), {key: np.concatenate([d[key] for d in diagnostics]) for key in diagnostics[0]}
@@ -91,7 +93,9 @@ def run_trials(
     while active:
         if record_frames_of in active:
             frames.append(observations[record_frames_of]["pixels"][camera])
-        action, diagnostics = _act_in_chunks(arm, [observations[i]["pixels"][camera] for i in active], camera, active)
+        images = [observations[i]["pixels"][camera] for i in active]
+        expert = [float(infos[i]["expert_action"]) for i in active]
+        action, diagnostics = _act_in_chunks(arm, images, expert, camera, active)
         still_active = []
         for row, i in enumerate(active):
             info = infos[i]
