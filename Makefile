@@ -9,7 +9,13 @@ DEMO_STEPS ?= 1500
 DEMO_RUNS ?= 3
 DEMO_SCENARIOS ?= 30
 DEMO_CHECKPOINTS ?= last
+DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,classification_only,mc_dropout,ensemble
+DEMO_HANDOVER ?= --handover-scores one_minus_max_p,entropy,mc_std,ensemble_std --handover-rates 0.05,0.2
+DEMO_REGRESSION_ONLY ?= 0
 RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
+# With DEMO_REGRESSION_ONLY=1: a second training configuration (classification loss weight 0) per seed.
+REGRESSION_ONLY_EVAL = $(if $(filter 1,$(DEMO_REGRESSION_ONLY)),$(foreach run,$(RUN_SEEDS),--regression-only-dir \
+	$(DEMO_DIR)/train_regression_only/seed_$(run)))
 
 # The first interpreter >= 3.12 among python3.13, python3.12, python3 and pyenv's installed versions.
 PYTHON ?= $(shell for c in python3.13 python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.1[2-9]*/bin/python 2>/dev/null); do \
@@ -45,16 +51,29 @@ demo: $(STAMP)
 	@mkdir -p $(DEMO_DIR); t0=$$(date +%s); \
 	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --scenarios train --episodes $(DEMO_EPISODES) --steering-range 30 \
 		--workers 2 --overwrite \
+	&& $(BIN)/caril-collect --output $(DEMO_DIR)/val --scenarios train --seed 1 --episodes 16 --steering-range 30 \
+		--workers 2 --overwrite \
+	&& $(BIN)/caril-collect --output $(DEMO_DIR)/shifted_held_out --scenarios held_out --seed 2 --episodes 16 \
+		--steering-range 30 --workers 2 --overwrite \
+	&& $(BIN)/caril-collect --output $(DEMO_DIR)/shifted_dusk --scenarios train --palette dusk --seed 3 --episodes 16 \
+		--steering-range 30 --workers 2 --overwrite \
 	&& t1=$$(date +%s) \
 	&& $(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --train-towns '' --split-towns train \
 		--overwrite \
-	&& t2=$$(date +%s) && rm -rf $(DEMO_DIR)/train \
+	&& t2=$$(date +%s) && rm -rf $(DEMO_DIR)/train $(DEMO_DIR)/train_regression_only \
 	&& for run in $(RUN_SEEDS); do \
 		$(BIN)/lerobot-train --config_path=configs/train_quickstart.json --dataset.root=$(DEMO_DIR)/prepared/train \
 			--output_dir=$(DEMO_DIR)/train/seed_$$run --steps=$(DEMO_STEPS) --seed=$$run || exit 1; \
+		if [ "$(DEMO_REGRESSION_ONLY)" = 1 ]; then \
+			$(BIN)/lerobot-train --config_path=configs/train_quickstart.json \
+				--dataset.root=$(DEMO_DIR)/prepared/train --policy.classification_loss_weight=0 \
+				--output_dir=$(DEMO_DIR)/train_regression_only/seed_$$run --steps=$(DEMO_STEPS) --seed=$$run || exit 1; \
+		fi; \
 	done \
 	&& t3=$$(date +%s) \
 	&& $(BIN)/caril-eval $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run)) \
+		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
+		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) \
 		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --output $(DEMO_DIR)/eval --overwrite \
 	&& t4=$$(date +%s) \
 	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
@@ -65,7 +84,9 @@ demo: $(STAMP)
 
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=6000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
-		DEMO_CHECKPOINTS=first,last
+		DEMO_CHECKPOINTS=first,last DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),regression_only \
+		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
+		--handover-rates 0.02,0.05,0.1,0.2"
 
 # Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.
 readme: $(STAMP)
