@@ -93,11 +93,28 @@ def build_encoder(backbone: str, image_shape: tuple[int, int, int], weights: str
     resnet = getattr(torchvision.models, backbone)(weights=None)
     name = weights_name(backbone, weights)
     if name is not None:
-        resnet.load_state_dict(_load_state_dict(name))
+        _load_into(resnet, backbone, name)
     stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
     blocks = [block for layer in (resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4) for block in layer]
     head = nn.Sequential(resnet.avgpool, nn.Flatten())
     return Encoder([stem, *blocks], head, resnet.fc.in_features, frozen_units)
+
+
+def _load_into(resnet: nn.Module, backbone: str, weights: str) -> None:
+    """Load ``weights`` into ``resnet``; weights of another architecture raise a ValueError naming both."""
+    state = _load_state_dict(weights)
+    expected = resnet.state_dict()
+    missing = expected.keys() - state.keys()
+    unexpected = state.keys() - expected.keys()
+    reshaped = [key for key in expected.keys() & state.keys() if state[key].shape != expected[key].shape]
+    if missing or unexpected or reshaped:
+        example = sorted(reshaped or missing or unexpected)[0]
+        raise ValueError(
+            f"backbone weights {weights} are not {backbone} weights (--policy.backbone): {len(reshaped)} of its "
+            f"{len(expected)} tensors have another shape, {len(missing)} are missing, {len(unexpected)} are unexpected "
+            f"(first: {example}); pass a torchvision {backbone} state dict"
+        )
+    resnet.load_state_dict(state)
 
 
 def _load_state_dict(weights: str) -> dict[str, Tensor]:

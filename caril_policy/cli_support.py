@@ -1,7 +1,10 @@
-"""Conventions shared by the ``caril-*`` commands: usage errors, help text and the start of ``main()``.
+"""Conventions shared by the ``caril-*`` commands and by our LeRobot configs: how a bad input or a failure
+of the system reaches the person at the terminal.
 
-Each command's ``main()`` parses its arguments, validates everything it can before any work starts
-(a :class:`UsageError` becomes argparse's usage message and exit code 2), then runs and prints.
+* Each command's ``main()`` parses its arguments and validates everything it can before any work starts
+  (a :class:`UsageError` becomes argparse's usage message and exit code 2), then runs and prints.
+* ``CarilConfig`` and the ``caril_driving`` env config raise :class:`ConfigError` naming the
+  ``--policy.*`` / ``--env.*`` flag, which ``lerobot-train`` and ``lerobot-eval`` print before any work.
 """
 
 from __future__ import annotations
@@ -9,9 +12,27 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Sequence
 
+from draccus.utils import DecodingError
+
 
 class UsageError(ValueError):
     """Bad command-line input, reported before any work starts."""
+
+
+class BrokenFileError(ValueError):
+    """A file that exists but cannot be used (invalid JSON, missing keys); the message names it and what to do."""
+
+
+class ConfigError(DecodingError):
+    """A bad value in a LeRobot config of ours, raised from its ``__post_init__``; the message names the flag.
+
+    draccus turns a ``ValueError`` raised while it builds a config into "Couldn't instantiate class ... using
+    the given arguments", dropping the message, but passes its own ``DecodingError`` through, which LeRobot's
+    parser prints as ``error: ...`` (exit code 1). So this is not a ``ValueError``: catch ``ConfigError``.
+    """
+
+    def __init__(self, message: str):
+        super().__init__((), message)
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):

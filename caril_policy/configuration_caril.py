@@ -1,12 +1,16 @@
 """CarilConfig: the LeRobot configuration of the CARIL dual-head steering policy (registered as "caril")."""
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
+from huggingface_hub.utils import HFValidationError, validate_repo_id
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION
 
 from caril_policy.backbones import BACKBONES, IMAGENET, PAPER_FROZEN_UNITS, check_weights
+from caril_policy.cli_support import BrokenFileError, ConfigError
 from caril_policy.correction import CORRECTION_MODES
 from caril_policy.scheduler import ExponentialDecaySchedulerConfig
 
@@ -95,39 +99,72 @@ class CarilConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 0.0
 
     def __post_init__(self) -> None:
+        """Validate every field; a :class:`~caril_policy.cli_support.ConfigError` names the ``--policy.*`` flag."""
         super().__post_init__()
         if self.backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {BACKBONES}")
-        check_weights(self.backbone, self.pretrained_backbone_weights)
+            raise _bad("backbone", f"is {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        try:
+            check_weights(self.backbone, self.pretrained_backbone_weights)
+        except ValueError as error:
+            raise ConfigError(f"--policy.pretrained_backbone_weights: {error}") from None
         if self.frozen_backbone_units is None:
             pretrained = self.pretrained_backbone_weights is not None
             self.frozen_backbone_units = PAPER_FROZEN_UNITS.get(self.backbone, 0) if pretrained else 0
         elif self.frozen_backbone_units < 0:
-            raise ValueError(f"frozen_backbone_units must be >= 0, got {self.frozen_backbone_units}")
+            raise _bad("frozen_backbone_units", f"must be >= 0, got {self.frozen_backbone_units}")
         elif self.frozen_backbone_units > 0 and self.pretrained_backbone_weights is None:
-            raise ValueError("frozen_backbone_units > 0 without pretrained_backbone_weights freezes random features")
-        if self.num_bins < 2:
-            raise ValueError(f"num_bins must be at least 2, got {self.num_bins}")
-        if not 0.0 < self.correction_tau <= 1.0:
-            raise ValueError(f"correction_tau must be in (0, 1], got {self.correction_tau}")
-        if not 0.0 < self.correction_low_confidence <= 1.0:
-            raise ValueError(f"correction_low_confidence must be in (0, 1], got {self.correction_low_confidence}")
-        if self.correction_mode not in CORRECTION_MODES:
-            raise ValueError(f"unknown correction_mode {self.correction_mode!r}; choose one of {CORRECTION_MODES}")
-        if self.correction_samples < 1:
-            raise ValueError(f"correction_samples must be at least 1, got {self.correction_samples}")
-        if not (self.fc_dims and all(d > 0 for d in self.fc_dims) and self.head_dim > 0):
-            raise ValueError(f"fc_dims and head_dim must be positive, got {self.fc_dims} and {self.head_dim}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if min(self.regression_loss_weight, self.classification_loss_weight) < 0:
-            raise ValueError("loss weights must be non-negative")
-        if self.steering_scale is not None and self.steering_scale <= 0:
-            raise ValueError(f"steering_scale must be positive, got {self.steering_scale}")
-        if self.normalization_mapping.get("ACTION") is not NormalizationMode.IDENTITY:
-            raise ValueError(
-                "normalization_mapping['ACTION'] must be IDENTITY: steering_scale maps action units to model units"
+            raise _bad(
+                "frozen_backbone_units",
+                f"is {self.frozen_backbone_units} without --policy.pretrained_backbone_weights: that freezes "
+                "random features; set it to 0 or give pretrained weights",
             )
+        if self.num_bins < 2:
+            raise _bad("num_bins", f"must be at least 2, got {self.num_bins}")
+        for name in ("correction_tau", "correction_low_confidence"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise _bad(name, f"must be in (0, 1], got {getattr(self, name)}")
+        if self.correction_mode not in CORRECTION_MODES:
+            raise _bad("correction_mode", f"is {self.correction_mode!r}; choose one of {', '.join(CORRECTION_MODES)}")
+        if self.correction_samples < 1:
+            raise _bad("correction_samples", f"must be at least 1, got {self.correction_samples}")
+        if not (self.fc_dims and all(d > 0 for d in self.fc_dims)):
+            raise _bad("fc_dims", f"must be a non-empty list of positive sizes, got {self.fc_dims}")
+        if self.head_dim <= 0:
+            raise _bad("head_dim", f"must be positive, got {self.head_dim}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise _bad("dropout", f"must be in [0, 1), got {self.dropout}")
+        for name in ("regression_loss_weight", "classification_loss_weight"):
+            if getattr(self, name) < 0:
+                raise _bad(name, f"must be >= 0, got {getattr(self, name)}")
+        if self.steering_scale is not None and self.steering_scale <= 0:
+            raise _bad("steering_scale", f"must be positive, got {self.steering_scale}")
+        if self.normalization_mapping.get("ACTION") is not NormalizationMode.IDENTITY:
+            raise ConfigError(
+                "--policy.normalization_mapping['ACTION'] must be IDENTITY: steering_scale maps action units to "
+                "model units"
+            )
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs) -> "CarilConfig":
+        """LeRobot's loader, with a clear error for a missing local path and for another policy's checkpoint."""
+        name = str(pretrained_name_or_path)
+        if not Path(name).expanduser().exists() and not _is_repo_id(name):
+            raise FileNotFoundError(
+                f"checkpoint {name} does not exist (nor is it a Hub repo id user/name): pass a pretrained_model "
+                "directory, e.g. <output_dir>/checkpoints/last/pretrained_model"
+            )
+        try:
+            config = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        except json.JSONDecodeError as error:
+            raise BrokenFileError(
+                f"{name}: config.json is not valid JSON ({error}); the checkpoint is damaged, copy or save it again"
+            ) from None
+        if not isinstance(config, cls):
+            raise ValueError(
+                f"{name} is a checkpoint of the {config.type!r} policy, not of 'caril': load it with that policy's "
+                "class, or with LeRobot's make_policy"
+            )
+        return config
 
     @property
     def image_feature_key(self) -> str:
@@ -176,3 +213,15 @@ class CarilConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+def _bad(field: str, problem: str) -> ConfigError:
+    return ConfigError(f"--policy.{field} {problem}")
+
+
+def _is_repo_id(name: str) -> bool:
+    try:
+        validate_repo_id(name)
+    except HFValidationError:
+        return False
+    return True

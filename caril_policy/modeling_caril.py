@@ -21,6 +21,7 @@ from caril_policy.backbones import build_encoder
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.correction import CorrectionResult, correct_steering
 from caril_policy.data.metadata import caril_metadata_path, read_caril_metadata
+from caril_policy.processor_caril import check_image
 from caril_policy.steering import bin_edges, steering_to_bin, to_action_units, to_model_units
 
 # Set while a checkpoint is being loaded: its weights replace the backbone's, so none are fetched.
@@ -86,10 +87,14 @@ class CarilPolicy(PreTrainedPolicy):
         self.reset()
 
     @classmethod
-    def from_pretrained(cls, *args, **kwargs) -> "CarilPolicy":
+    def from_pretrained(cls, pretrained_name_or_path, *, config: CarilConfig | None = None, **kwargs) -> "CarilPolicy":
+        """LeRobot's loader; the config comes from :meth:`CarilConfig.from_pretrained`, which names a missing
+        path and another policy's checkpoint."""
+        if config is None:
+            config = CarilConfig.from_pretrained(pretrained_name_or_path, **kwargs)
         token = _LOADING_CHECKPOINT.set(True)
         try:
-            return super().from_pretrained(*args, **kwargs)
+            return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
         finally:
             _LOADING_CHECKPOINT.reset(token)
 
@@ -123,10 +128,14 @@ class CarilPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``."""
+        """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``.
+
+        Raises ``ValueError`` for images of another shape than the config's or holding NaN / inf."""
         if self.training:  # dropout off; eval() walks every module, so only call it when needed
             self.eval()
-        regression, logits = self.model(batch[self.image_key])
+        images = batch[self.image_key]
+        check_image(images, self.image_key, self.config.image_features[self.image_key].shape)
+        regression, logits = self.model(images)
         probs = logits.softmax(dim=1)
         correction = correct_steering(
             regression,

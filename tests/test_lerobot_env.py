@@ -9,6 +9,7 @@ import pytest
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 
+from caril_policy.cli_support import ConfigError
 from tests.synthetic import pilotnet_policy
 
 BIN = Path(sys.executable).parent
@@ -38,8 +39,36 @@ def test_env_config_builds_the_driving_world_with_lerobot_features():
     assert observation["pixels"]["front"].shape == (2, 48, 160, 3)
     assert env.call("_max_episode_steps")[0] == env.call("max_steps")[0]
     env.close()
-    with pytest.raises(ValueError, match="unknown route"):
-        EnvConfig.get_choice_class("caril_driving")(task="three_turn")
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"task": "three_turn"}, "unknown --env.task 'three_turn'; valid choices: straight, one_turn, two_turn"),
+        ({"town": "town_z"}, "unknown --env.town 'town_z'; valid choices: town_a, town_b, town_c"),
+        ({"camera": "rear"}, "unknown --env.camera 'rear'; valid choices: front, bev"),
+        ({"image_height": 8}, "--env.image_height/--env.image_width must be (height, width), two integers from 16"),
+        ({"fps": 0}, "--env.fps must be a positive integer, got 0"),
+        ({"speed": 0.0}, "--env.speed must be a positive number, got 0.0"),
+        ({"steering_range": 2.0}, "--env.steering_range must be at most pi/2, got 2.0"),
+        ({"episode_length": -1}, "--env.episode_length must be None or a positive integer, got -1"),
+    ],
+)
+def test_env_config_names_the_flag_of_a_bad_value(fields, message):
+    with pytest.raises(ConfigError) as error:
+        EnvConfig.get_choice_class("caril_driving")(**fields)
+    assert str(error.value).startswith(f"--env.type=caril_driving: {message}")
+
+
+def test_bad_env_and_policy_flags_reach_the_lerobot_eval_user_before_any_work(checkpoint, tmp_path):
+    common = [f"--policy.path={checkpoint}", "--env.type=caril_driving", f"--output_dir={tmp_path / 'out'}"]
+    for flag, message in [
+        ("--env.task=three_turn", "error: --env.type=caril_driving: unknown --env.task 'three_turn'; valid choices"),
+        ("--policy.correction_tau=2", "error: --policy.correction_tau must be in (0, 1], got 2"),
+    ]:
+        result = subprocess.run([str(BIN / "lerobot-eval"), *common, flag], capture_output=True, text=True, timeout=600)
+        assert result.returncode == 1 and message in result.stderr, result.stderr[-3000:]
+    assert not (tmp_path / "out").exists()
 
 
 def test_lerobot_eval_drives_the_policy_and_writes_its_report(checkpoint, tmp_path):

@@ -7,13 +7,15 @@ import pytest
 import torch
 import torchvision
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.factory import make_policy
 from lerobot.utils.constants import ACTION
 from safetensors.torch import save_file
 
 from caril_policy import CarilConfig, CarilPolicy, correct_steering
+from caril_policy.cli_support import BrokenFileError, ConfigError
 from caril_policy.steering import steering_to_bin, to_model_units
-from tests.synthetic import STEERING_SCALE, write_steering_dataset
+from tests.synthetic import STEERING_SCALE, pilotnet_policy, write_steering_dataset
 
 IMAGE = "observation.images.front"
 
@@ -45,23 +47,29 @@ def batch_of(dataset, n: int = 8) -> dict:
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"correction_tau": 0.0}, r"correction_tau must be in \(0, 1\]"),
-        ({"correction_tau": 1.5}, r"correction_tau must be in \(0, 1\]"),
-        ({"num_bins": 1}, "num_bins must be at least 2"),
-        ({"backbone": "vgg16"}, "unknown backbone 'vgg16'"),
-        ({"correction_mode": "mean"}, "unknown correction_mode"),
-        ({"correction_samples": 0}, "correction_samples must be at least 1"),
-        ({"pretrained_backbone_weights": "imagenet"}, "pilotnet is trained from scratch"),
+        ({"correction_tau": 0.0}, r"--policy.correction_tau must be in \(0, 1\], got 0.0"),
+        ({"correction_tau": 1.5}, r"--policy.correction_tau must be in \(0, 1\], got 1.5"),
+        ({"correction_low_confidence": 2.0}, r"--policy.correction_low_confidence must be in \(0, 1\]"),
+        ({"num_bins": 1}, "--policy.num_bins must be at least 2, got 1"),
+        ({"backbone": "vgg16"}, "--policy.backbone is 'vgg16'; choose one of resnet50, resnet18, pilotnet"),
+        ({"correction_mode": "mean"}, "--policy.correction_mode is 'mean'; choose one of sampled, expected"),
+        ({"correction_samples": 0}, "--policy.correction_samples must be at least 1"),
+        ({"pretrained_backbone_weights": "imagenet"}, "--policy.pretrained_backbone_weights: pilotnet is trained"),
         (
             {"backbone": "resnet18", "pretrained_backbone_weights": "NoSuch_Weights.X"},
-            "unknown torchvision weights",
+            "--policy.pretrained_backbone_weights: unknown torchvision weights",
         ),
         (
             {"backbone": "resnet18", "pretrained_backbone_weights": "ResNet50_Weights.IMAGENET1K_V1"},
             "do not belong",
         ),
-        ({"backbone": "resnet18", "frozen_backbone_units": 2}, "freezes random features"),
-        ({"steering_scale": -1.0}, "steering_scale must be positive"),
+        ({"backbone": "resnet18", "frozen_backbone_units": 2}, "--policy.frozen_backbone_units is 2 without"),
+        ({"backbone": "resnet18", "frozen_backbone_units": -1}, "--policy.frozen_backbone_units must be >= 0"),
+        ({"fc_dims": []}, "--policy.fc_dims must be a non-empty list"),
+        ({"head_dim": 0}, "--policy.head_dim must be positive"),
+        ({"dropout": 1.0}, r"--policy.dropout must be in \[0, 1\)"),
+        ({"regression_loss_weight": -1.0}, "--policy.regression_loss_weight must be >= 0"),
+        ({"steering_scale": -1.0}, "--policy.steering_scale must be positive"),
         (
             {
                 "normalization_mapping": {
@@ -69,12 +77,12 @@ def batch_of(dataset, n: int = 8) -> dict:
                     "ACTION": NormalizationMode.MEAN_STD,
                 }
             },
-            "must be IDENTITY",
+            r"--policy.normalization_mapping\['ACTION'\] must be IDENTITY",
         ),
     ],
 )
-def test_config_rejects_bad_values(overrides, message):
-    with pytest.raises(ValueError, match=message):
+def test_config_rejects_bad_values_naming_the_flag(overrides, message):
+    with pytest.raises(ConfigError, match=message):
         config(**overrides)
 
 
@@ -131,6 +139,14 @@ def test_backbone_weights_load_from_a_local_file(tmp_path):
         assert torch.equal(last_block.conv2.weight, state["layer4.1.conv2.weight"])
     with pytest.raises(FileNotFoundError, match="does not exist"):
         CarilPolicy(config(backbone="resnet18", pretrained_backbone_weights=str(tmp_path / "missing.pth")))
+
+
+def test_backbone_weights_of_another_architecture_name_the_file_and_the_backbone(tmp_path):
+    weights = tmp_path / "resnet34.safetensors"
+    save_file(torchvision.models.resnet34().state_dict(), weights)
+    message = rf"backbone weights {weights} are not resnet18 weights \(--policy.backbone\): .* are unexpected"
+    with pytest.raises(ValueError, match=message):
+        CarilPolicy(config(backbone="resnet18", pretrained_backbone_weights=str(weights)))
 
 
 def fail_download(*args, **kwargs):
@@ -205,6 +221,41 @@ def test_select_action_returns_steering_and_exposes_the_steps_diagnostics(steeri
     assert (step.correction.case == 2).all()
     chosen = step.correction.steering if enabled else step.regression
     assert torch.allclose(action[:, 0], chosen / STEERING_SCALE)
+
+
+def test_select_action_refuses_non_finite_images_and_other_shapes(steering_dataset):
+    policy, preprocessor, _ = pilotnet_policy()
+    image = batch_of(steering_dataset)[IMAGE]
+    nan = image.clone()
+    nan[0, 0, 0, 0] = float("nan")
+    cases = [
+        (nan, "holds NaN or infinite values"),
+        (torch.full_like(image, float("inf")), "holds NaN or infinite values"),
+        (torch.rand(8, 3, 96, 96), r"shape \(B, 3, 64, 64\), got \(8, 3, 96, 96\)"),
+        (image[:, :1], r"shape \(B, 3, 64, 64\), got \(8, 1, 64, 64\)"),
+        (image[0], r"shape \(B, 3, 64, 64\), got \(3, 64, 64\)"),
+    ]
+    for images, message in cases:
+        with pytest.raises(ValueError, match=f"{IMAGE}: .*{message}"):
+            policy.select_action({IMAGE: images})
+    # through the pipeline: refused before the normaliser would broadcast one channel to RGB
+    for images, message in cases[:2] + cases[3:4]:
+        with pytest.raises(ValueError, match=f"{IMAGE}: .*{message}"):
+            preprocessor({IMAGE: images})
+    assert policy.select_action(preprocessor({IMAGE: image})).shape == (8, 1)
+
+
+def test_from_pretrained_names_another_policy_type_a_missing_path_and_a_broken_config(tmp_path):
+    ACTConfig(device="cpu", push_to_hub=False).save_pretrained(tmp_path / "act")
+    with pytest.raises(ValueError, match=r"act is a checkpoint of the 'act' policy, not of 'caril'"):
+        CarilPolicy.from_pretrained(tmp_path / "act")
+    missing = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    with pytest.raises(FileNotFoundError, match=f"checkpoint {missing} does not exist"):
+        CarilPolicy.from_pretrained(missing)
+    CarilPolicy(config()).save_pretrained(tmp_path / "broken")
+    (tmp_path / "broken" / "config.json").write_text('{"type": "caril",')
+    with pytest.raises(BrokenFileError, match=r"broken: config.json is not valid JSON"):
+        CarilPolicy.from_pretrained(tmp_path / "broken")
 
 
 def test_reset_reseeds_the_correction(steering_dataset):
