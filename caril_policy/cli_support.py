@@ -3,6 +3,9 @@ of the system reaches the person at the terminal.
 
 * Each command's ``main()`` parses its arguments and validates everything it can before any work starts
   (a :class:`UsageError` becomes argparse's usage message and exit code 2), then runs and prints.
+* The console scripts run ``main()`` under :func:`run_command`: a failure of the system (read-only or full
+  disk, a path through a regular file, a missing file) or a broken file (:class:`BrokenFileError`) ends in
+  one sentence naming the path and what to do, exit code 1; ``CARIL_DEBUG=1`` shows the traceback instead.
 * ``CarilConfig`` and the ``caril_driving`` env config raise :class:`ConfigError` naming the
   ``--policy.*`` / ``--env.*`` flag, which ``lerobot-train`` and ``lerobot-eval`` print before any work.
 """
@@ -10,9 +13,15 @@ of the system reaches the person at the terminal.
 from __future__ import annotations
 
 import argparse
+import errno
+import importlib
+import os
+import sys
 from collections.abc import Callable, Sequence
 
 from draccus.utils import DecodingError
+
+DEBUG_ENV = "CARIL_DEBUG"
 
 
 class UsageError(ValueError):
@@ -57,3 +66,71 @@ def parse_and_validate[Checked](
         return args, validate(args)
     except UsageError as error:
         parser.error(str(error))
+
+
+def run_command(
+    prog: str,
+    main: Callable[[list[str] | None], int],
+    argv: list[str] | None = None,
+    output_flags: Sequence[str] = ("--output",),
+) -> int:
+    """``main(argv)``; a system failure or broken file ends in one sentence on stderr and exit code 1.
+
+    ``output_flags`` name where the command writes: the path reported when the error carries none (a full
+    disk fails a ``write()``, which names no file).
+    """
+    try:
+        return main(argv)
+    except Exception as error:
+        problem = describe_failure(error, argv if argv is not None else sys.argv[1:], output_flags)
+        if problem is None or os.environ.get(DEBUG_ENV, "") not in ("", "0"):
+            raise
+        print(f"{prog}: {problem} (set {DEBUG_ENV}=1 to see the traceback)", file=sys.stderr)
+        return 1
+
+
+def describe_failure(error: BaseException, argv: Sequence[str], output_flags: Sequence[str]) -> str | None:
+    """One sentence for the first OSError or :class:`BrokenFileError` in ``error``'s chain, else None."""
+    while error is not None and not isinstance(error, OSError | BrokenFileError):
+        error = error.__cause__ or error.__context__
+    if error is None:
+        return None
+    if isinstance(error, BrokenFileError) or error.errno is None:
+        return str(error)
+    path = error.filename or next(filter(None, (_flag_value(argv, flag) for flag in output_flags)), None)
+    where = str(path) if path is not None else "the output path (" + "/".join(output_flags) + ")"
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on the disk of {where}: free some space there or write elsewhere"
+    if error.errno == errno.EROFS:
+        return f"{where} is on a read-only file system: choose a writable location"
+    if error.errno in (errno.EACCES, errno.EPERM):
+        return f"permission denied for {where}: fix its permissions or choose another location"
+    if error.errno == errno.ENOTDIR:
+        return f"{where}: part of this path is a regular file, not a directory; choose another path"
+    if error.errno == errno.ENOENT:
+        return f"{where} does not exist: check the path"
+    return f"{where}: {error.strerror or error}"
+
+
+def _flag_value(argv: Sequence[str], flag: str) -> str | None:
+    for index, arg in enumerate(argv):
+        if arg == flag and index + 1 < len(argv):
+            return argv[index + 1]
+        if arg.startswith(flag + "="):
+            return arg.removeprefix(flag + "=")
+    return None
+
+
+def _console_script(prog: str, module: str, output_flags: Sequence[str] = ("--output",)) -> Callable[[], int]:
+    def script() -> int:
+        return run_command(prog, importlib.import_module(module).main, output_flags=output_flags)
+
+    script.__doc__ = f"The ``{prog}`` console script: ``{module}.main`` under :func:`run_command`."
+    return script
+
+
+# The console scripts of pyproject.toml.
+caril_collect = _console_script("caril-collect", "caril_policy.data.collect")
+caril_prepare = _console_script("caril-prepare", "caril_policy.data.prepare")
+caril_eval = _console_script("caril-eval", "caril_policy.evaluation.cli")
+caril_hub = _console_script("caril-hub", "caril_policy.data.hub", ("--output", "--root"))

@@ -1,6 +1,10 @@
 """The whole pipeline through its real commands: caril-collect -> caril-prepare -> lerobot-train -> caril-eval."""
 
+import contextlib
+import errno
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -8,6 +12,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from caril_policy import cli_support
+from caril_policy.data import prepare
 from caril_policy.evaluation import cli as eval_cli
 from caril_policy.evaluation.rollout import STEP_COLUMNS
 
@@ -117,3 +123,124 @@ def test_caril_eval_never_overwrites_without_the_flag_nor_anything_but_its_own_o
         eval_cli.main(["--train-dir", str(pipeline.parent / "train"), "--output", str(raw), "--overwrite"])
     assert "not a caril-eval output" in capsys.readouterr().err
     assert (raw / "meta" / "info.json").is_file()
+
+
+# ----------------------------------------------------------------------------------------------
+# failures of the system: one sentence naming the path and what to do, nothing half-written
+
+
+def failing_args(command: str, work: Path, out: Path) -> list:
+    """Arguments that make ``command`` write to ``out``."""
+    return {
+        "caril-collect": [
+            "--output", out, "--towns", "town_a", "--routes", "straight", "--episodes", 1, "--max-steps", 12,
+            "--image-size", 32, "--steering-range", 30, "--workers", 1,
+        ],
+        "caril-prepare": ["--input", work / "raw", "--output", out],
+        "caril-eval": [
+            "--train-dir", work / "train", "--output", out, "--routes", "straight", "--conditions", "nominal",
+            "--trials", 1, "--n-points", 50,
+        ],
+        "caril-hub": ["card", "--root", work / "raw", "--output", out],
+    }[command]  # fmt: skip
+
+
+@pytest.fixture
+def mount_tmpfs(tmp_path):
+    """``mount_tmpfs(name, options)``: a fresh tmpfs at ``tmp_path / name``, unmounted afterwards (needs root)."""
+    mounted = []
+
+    def mount(name: str, options: str) -> Path:
+        path = tmp_path / name
+        path.mkdir()
+        if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)]).returncode:
+            pytest.skip("mounting a tmpfs needs root")
+        mounted.append(path)
+        return path
+
+    yield mount
+    for path in mounted:
+        subprocess.run(["umount", str(path)], check=True)
+
+
+def output_that_fails(kind: str, tmp_path: Path, mount_tmpfs) -> tuple[Path, str]:
+    """An output path that fails the way ``kind`` says, and the hint the message must give."""
+    if kind == "read_only":
+        if os.geteuid() != 0:  # root writes through permission bits, so root gets a read-only file system
+            (tmp_path / "locked").mkdir(mode=0o555)
+            return tmp_path / "locked" / "out", "permission denied for"
+        return mount_tmpfs("read_only", "ro,size=1m") / "out", "is on a read-only file system"
+    if kind == "full_disk":
+        disk = mount_tmpfs("full", "size=16k")
+        with contextlib.suppress(OSError), open(disk / "filler", "wb") as filler:
+            filler.write(b"\0" * 64 * 1024)  # fill it up: every later write fails with ENOSPC
+        return disk / "out", "no space left on the disk of"
+    (tmp_path / "a_file").write_text("not a directory")
+    return tmp_path / "a_file" / "out", "part of this path is a regular file, not a directory"
+
+
+@pytest.mark.parametrize("kind", ["read_only", "full_disk", "through_a_file"])
+@pytest.mark.parametrize("command", ["caril-collect", "caril-prepare", "caril-eval", "caril-hub"])
+def test_system_failures_end_in_one_sentence_and_leave_no_output(
+    command, kind, pipeline, tmp_path, mount_tmpfs, monkeypatch, capsys
+):
+    out, hint = output_that_fails(kind, tmp_path, mount_tmpfs)
+    monkeypatch.setattr(sys, "argv", [command, *map(str, failing_args(command, pipeline.parent, out))])
+    script = getattr(cli_support, command.replace("-", "_"))  # what the console script runs
+    assert script() == 1
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"{command}: ") and hint in last, err[-2000:]
+    assert str(out.parent) in last and last.endswith("(set CARIL_DEBUG=1 to see the traceback)")
+    assert "Traceback" not in err
+    assert not out.exists()  # nothing half-written where the output belongs
+
+
+def test_caril_debug_shows_the_traceback(pipeline, tmp_path, monkeypatch):
+    (tmp_path / "a_file").write_text("not a directory")
+    monkeypatch.setenv(cli_support.DEBUG_ENV, "1")
+    argv = failing_args("caril-prepare", pipeline.parent, tmp_path / "a_file" / "out")
+    with pytest.raises(NotADirectoryError):
+        cli_support.run_command("caril-prepare", prepare.main, list(map(str, argv)))
+
+
+def test_a_failed_write_without_a_file_name_names_the_output():
+    error = OSError(errno.ENOSPC, "No space left on device")  # what a full disk raises from write()
+    wrapped = RuntimeError("An error occurred while generating the dataset")
+    wrapped.__cause__ = error
+    described = cli_support.describe_failure(wrapped, ["--input", "in", "--output=data/x"], ("--output",))
+    assert described == "no space left on the disk of data/x: free some space there or write elsewhere"
+    assert cli_support.describe_failure(ValueError("a bug"), [], ("--output",)) is None  # keeps its traceback
+
+
+def test_a_missing_checkpoint_is_named_by_the_caril_eval_console_script(tmp_path):
+    missing = tmp_path / "outputs" / "train" / "checkpoints" / "last" / "pretrained_model"
+    result = subprocess.run(
+        [str(BIN / "caril-eval"), "--checkpoint", str(missing), "--output", str(tmp_path / "eval")],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert f"caril-eval: checkpoint {missing} does not exist" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "eval").exists()
+
+
+def test_a_broken_caril_json_is_named(pipeline, tmp_path, monkeypatch, capsys):
+    work = pipeline.parent
+    broken = tmp_path / "train_split"
+    shutil.copytree(work / "prepared" / "train", broken)
+    caril_json = broken / "meta" / "caril.json"
+    caril_json.write_text(caril_json.read_text()[:200])
+    with pytest.raises(SystemExit) as exit_info:
+        prepare.main(["--input", str(broken), "--output", str(tmp_path / "prepared")])
+    assert exit_info.value.code == 2
+    assert f"--input: {caril_json} is not valid JSON" in capsys.readouterr().err
+    checkpoint = tmp_path / "checkpoint"  # trained on the broken copy
+    shutil.copytree(work / "train" / "checkpoints" / "last" / "pretrained_model", checkpoint)
+    train_config = json.loads((checkpoint / "train_config.json").read_text())
+    train_config["dataset"]["root"] = str(broken)
+    (checkpoint / "train_config.json").write_text(json.dumps(train_config))
+    argv = ["--checkpoint", str(checkpoint), "--test-dataset", str(work / "prepared" / "test")]
+    monkeypatch.setattr(sys, "argv", ["caril-eval", *argv, "--output", str(tmp_path / "eval")])
+    assert cli_support.caril_eval() == 1
+    assert f"caril-eval: {caril_json} is not valid JSON" in capsys.readouterr().err
+    assert not (tmp_path / "eval").exists()

@@ -18,7 +18,7 @@ from pathlib import Path
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
 from caril_policy.data.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_dataset_card
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
-from caril_policy.data.metadata import read_caril_metadata
+from caril_policy.data.metadata import read_caril_metadata, write_text_atomic
 
 # Hub license identifiers accepted by --license (https://huggingface.co/docs/hub/repositories-licenses).
 LICENSES = (
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "card":
         card = render_dataset_card(args.root, args.repo_id, args.license)
         if args.output:
-            args.output.write_text(str(card))
+            write_text_atomic(args.output, str(card))
             print(f"wrote the card of {args.root} to {args.output}")
         else:
             print(str(card))

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from caril_policy.cli_support import BrokenFileError
 from caril_policy.json_values import to_jsonable
 from caril_policy.steering import bin_edges, saturated_share, steering_labels
 
@@ -180,17 +181,22 @@ def caril_metadata_path(root: str | Path) -> Path:
 def read_caril_metadata(root: str | Path) -> dict[str, Any]:
     """The ``meta/caril.json`` of the dataset at ``root``.
 
-    Raises ``FileNotFoundError`` when the dataset has none and ``ValueError`` when it lacks the keys
-    the policy needs (``steering_scale``, ``steering_range_rad``).
+    Raises ``FileNotFoundError`` when the dataset has none and :class:`BrokenFileError` (a ``ValueError``)
+    naming the file when it is not valid JSON or lacks the keys the policy needs (``steering_scale``,
+    ``steering_range_rad``).
     """
     path = caril_metadata_path(root)
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: not a CARIL dataset (record one with caril-collect)")
-    with open(path) as f:
-        meta = json.load(f)
+    remedy = "restore it from the dataset's source, or write the dataset again (caril-collect, caril-prepare)"
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise BrokenFileError(f"{path} is not valid JSON ({error}); {remedy}") from None
     for key in ("steering_scale", "steering_range_rad"):
-        if not isinstance(meta.get(key), int | float) or not math.isfinite(meta[key]) or meta[key] <= 0:
-            raise ValueError(f"{path}: '{key}' must be a positive number, got {meta.get(key)!r}")
+        value = meta.get(key) if isinstance(meta, dict) else None
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise BrokenFileError(f"{path}: '{key}' must be a positive number, got {value!r}; {remedy}")
     return meta
 
 
@@ -201,8 +207,13 @@ def write_caril_metadata(root: str | Path, meta: dict[str, Any]) -> Path:
             raise ValueError(f"CARIL metadata needs '{key}'")
     path = caril_metadata_path(root)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(to_jsonable(meta), indent=2) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".caril.", suffix=".json")
+    write_text_atomic(path, json.dumps(to_jsonable(meta), indent=2) + "\n")
+    return path
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file: a reader (or a full disk) never leaves half a file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
@@ -210,7 +221,6 @@ def write_caril_metadata(root: str | Path, meta: dict[str, Any]) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
 
 
 # ----------------------------------------------------------------------------------------------
