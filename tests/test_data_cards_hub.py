@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -109,17 +111,41 @@ def test_pull_validation(raw, tmp_path, capsys, no_network):
     assert "--repo-id must look like user/name" in _error(["pull", "--repo-id", "x", "--root", str(busy)], capsys)
 
 
-def test_pull_of_a_complete_root_needs_no_network(raw, monkeypatch, capsys, no_network):
+@pytest.fixture
+def offline(monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setattr("huggingface_hub.constants.HF_HUB_OFFLINE", True)
-    assert hub.main(["pull", "--repo-id", "user/caril-raw", "--root", str(raw)]) == 0
+
+
+@pytest.fixture
+def pulled(raw, tmp_path) -> Path:
+    """A copy of ``raw`` recorded as pulled from user/caril-raw at revision v3.0, as ``caril-hub pull`` leaves it."""
+    root = tmp_path / "pulled"
+    shutil.copytree(raw, root)
+    hub.record_pull(root, "user/caril-raw", "v3.0")
+    return root
+
+
+def test_pull_of_a_complete_root_needs_no_network(pulled, offline, capsys, no_network):
+    assert hub.main(["pull", "--repo-id", "user/caril-raw", "--root", str(pulled)]) == 0
+    assert hub.main(["pull", "--repo-id", "user/caril-raw", "--root", str(pulled), "--revision", "v3.0"]) == 0
     out = capsys.readouterr().out
     assert "already complete, loaded without downloading" in out and "60 frames" in out
 
 
-def test_pull_reports_an_incomplete_root(raw, tmp_path, capsys, no_network):
-    import shutil
+def test_pull_refuses_a_root_holding_another_dataset_or_revision(raw, pulled, offline, capsys, no_network):
+    before = {p: p.stat().st_mtime_ns for p in [*raw.rglob("*"), *pulled.rglob("*")]}
+    message = _error(["pull", "--repo-id", "someuser/other", "--root", str(pulled)], capsys)
+    assert f"--root {pulled} holds user/caril-raw, not someuser/other; pass --overwrite" in message
+    message = _error(["pull", "--repo-id", "user/caril-raw", "--root", str(pulled), "--revision", "v2.1"], capsys)
+    assert "holds user/caril-raw at revision v3.0, not v2.1; pass --overwrite to download that revision" in message
+    message = _error(["pull", "--repo-id", "user/caril-raw", "--root", str(raw)], capsys)  # written locally
+    assert f"--root {raw} already holds a dataset that caril-hub did not pull" in message
+    assert "may not be user/caril-raw; pass --overwrite to replace it" in message
+    assert {p: p.stat().st_mtime_ns for p in [*raw.rglob("*"), *pulled.rglob("*")]} == before  # nothing touched
 
+
+def test_pull_reports_an_incomplete_root(raw, tmp_path, capsys, no_network):
     partial = tmp_path / "partial"
     shutil.copytree(raw, partial)
     next((partial / "data").glob("*/*.parquet")).unlink()
@@ -127,9 +153,7 @@ def test_pull_reports_an_incomplete_root(raw, tmp_path, capsys, no_network):
     assert "is incomplete: 1 data file(s) missing" in message
 
 
-def test_pull_offline_fails_cleanly(tmp_path, monkeypatch, capsys, no_network):
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_OFFLINE", True)
+def test_pull_offline_fails_cleanly(tmp_path, offline, capsys, no_network):
     root = tmp_path / "new"
     assert hub.main(["pull", "--repo-id", "user/absent", "--root", str(root)]) == 1
     assert "cannot reach the Hub" in capsys.readouterr().err

@@ -4,13 +4,16 @@ Thin wrappers over LeRobot: ``push`` is ``LeRobotDataset(repo_id, root).push_to_
 with the card body from :mod:`caril_policy.data.cards` (LeRobot renders its own card template around
 it, uploads everything under the root except ``images/``, ``meta/caril.json`` included, and tags the
 codebase version); ``pull`` is ``LeRobotDataset(repo_id, root=...)``, which downloads the snapshot
-into the root, or loads it without any network call when the root already holds the complete
-dataset.
+into the root (and ``pull`` records the repo id and revision there), or loads it without any network
+call when the root already holds the complete dataset that an earlier ``pull`` recorded as that repo id
+(and revision, when given); any other existing root is refused, nothing is overwritten without
+``--overwrite``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -20,6 +23,7 @@ from caril_policy.data.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_d
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
 from caril_policy.data.metadata import read_caril_metadata, write_text_atomic
 
+PULL_RECORD = ".cache/huggingface/caril-hub-pull.json"
 # Hub license identifiers accepted by --license (https://huggingface.co/docs/hub/repositories-licenses).
 LICENSES = (
     "apache-2.0",
@@ -127,7 +131,7 @@ def validate_push(args: argparse.Namespace) -> None:
 
 
 def validate_pull(args: argparse.Namespace) -> str:
-    """``"download"`` or ``"complete"`` (the root already holds the whole dataset)."""
+    """``"download"`` or ``"complete"`` (the root already holds the whole dataset, pulled from --repo-id)."""
     check_repo_id(args.repo_id)
     root: Path = args.root
     if root.exists() and not root.is_dir():
@@ -137,13 +141,49 @@ def validate_pull(args: argparse.Namespace) -> str:
             raise UsageError(f"--root {root} exists and is not a LeRobot dataset; refusing to replace it")
         return "download"
     if root.exists() and any(root.iterdir()):
-        if dataset_problem(root) is None:
-            return "complete"
-        raise UsageError(
-            f"--root {root} exists and is not a complete dataset ({dataset_problem(root)}); "
-            "pass --overwrite to replace it or choose another root"
-        )
+        if dataset_problem(root) is not None:
+            raise UsageError(
+                f"--root {root} exists and is not a complete dataset ({dataset_problem(root)}); "
+                "pass --overwrite to replace it or choose another root"
+            )
+        check_pulled_from(root, args.repo_id, args.revision)
+        return "complete"
     return "download"
+
+
+def pull_record_path(root: Path) -> Path:
+    """Where ``pull`` records what it downloaded: beside huggingface_hub's own download records, which no
+    upload sends to the Hub."""
+    return Path(root) / PULL_RECORD
+
+
+def record_pull(root: Path, repo_id: str, revision: str | None) -> None:
+    """Record that ``root`` holds ``repo_id`` (at ``revision``, None: LeRobot's default) as pulled from the Hub."""
+    path = pull_record_path(root)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"repo_id": repo_id, "revision": revision}) + "\n")
+
+
+def check_pulled_from(root: Path, repo_id: str, revision: str | None) -> None:
+    """Refuse a complete ``root`` unless ``pull`` downloaded ``repo_id`` into it (at ``revision`` when given)."""
+    replace = f"pass --overwrite to replace it with {repo_id}, or choose another --root"
+    path = pull_record_path(root)
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(
+            f"--root {root} already holds a dataset that caril-hub did not pull (no {PULL_RECORD}), so it may not "
+            f"be {repo_id}; {replace}"
+        ) from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise UsageError(f"--root {root}: {path} is unreadable ({error}); {replace}") from None
+    if record.get("repo_id") != repo_id:
+        raise UsageError(f"--root {root} holds {record.get('repo_id')}, not {repo_id}; {replace}")
+    if revision is not None and record.get("revision") != revision:
+        raise UsageError(
+            f"--root {root} holds {repo_id} at revision {record.get('revision') or 'default'}, not {revision}; "
+            "pass --overwrite to download that revision, or choose another --root"
+        )
 
 
 def push(args: argparse.Namespace) -> None:
@@ -165,6 +205,8 @@ def pull(args: argparse.Namespace, state: str) -> None:
     if state == "download" and args.overwrite and args.root.exists():
         remove_dataset_dir(args.root)
     dataset = LeRobotDataset(args.repo_id, root=args.root, revision=args.revision)
+    if state == "download":
+        record_pull(args.root, args.repo_id, args.revision)
     how = "already complete, loaded without downloading" if state == "complete" else "downloaded"
     print(
         f"{args.repo_id}: {dataset.meta.total_frames} frames, {dataset.meta.total_episodes} episodes at "
