@@ -3,20 +3,25 @@
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import draccus
 import pytest
 import torch
+from draccus.utils import DecodingError
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION
+from safetensors.torch import load_file
 
 from caril_policy import CarilPolicy
 from tests.synthetic import STEERING_SCALE
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 CONFIGS = Path(__file__).parents[1] / "configs"
+IMAGE = "observation.images.front"
 
 
 def lerobot_train(*args: str) -> subprocess.CompletedProcess:
@@ -25,12 +30,11 @@ def lerobot_train(*args: str) -> subprocess.CompletedProcess:
     return result
 
 
-@pytest.fixture(scope="module")
-def trained(steering_dataset, tmp_path_factory) -> Path:
-    output = tmp_path_factory.mktemp("train") / "run"
+def train_run(dataset_root: Path, output: Path, steps: int) -> Path:
+    """A pilotnet run on the synthetic dataset (4 batches of 16 per epoch), a checkpoint every 3 steps."""
     lerobot_train(
         "--dataset.repo_id=local/synthetic",
-        f"--dataset.root={steering_dataset.root}",
+        f"--dataset.root={dataset_root}",
         "--dataset.use_imagenet_stats=false",
         "--policy.type=caril",
         "--policy.backbone=pilotnet",
@@ -39,13 +43,64 @@ def trained(steering_dataset, tmp_path_factory) -> Path:
         "--policy.push_to_hub=false",
         "--policy.optimizer_lr=1e-3",
         "--policy.optimizer_lr_decay_steps=10",
-        "--steps=6",
+        f"--steps={steps}",
         "--save_freq=3",
         "--batch_size=16",
         "--num_workers=0",
         f"--output_dir={output}",
     )
     return output
+
+
+def weights(run: Path, step: int) -> dict[str, torch.Tensor]:
+    return load_file(run / "checkpoints" / f"{step:06d}" / "pretrained_model" / "model.safetensors")
+
+
+@pytest.fixture(scope="module")
+def trained(steering_dataset, tmp_path_factory) -> Path:
+    return train_run(steering_dataset.root, tmp_path_factory.mktemp("train") / "run", steps=6)
+
+
+@pytest.fixture(scope="module")
+def resumed(trained) -> Path:
+    """``trained`` resumed from its step-6 checkpoint (mid-epoch) to step 9."""
+    config_path = trained / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    lerobot_train(f"--config_path={config_path}", "--resume=true", "--steps=9")
+    return trained
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(steering_dataset, tmp_path_factory) -> Path:
+    return train_run(steering_dataset.root, tmp_path_factory.mktemp("train") / "uninterrupted", steps=9)
+
+
+def test_bad_policy_flags_reach_the_lerobot_train_user_before_any_work(tmp_path):
+    started = time.perf_counter()
+    result = subprocess.run(
+        [LEROBOT_TRAIN, "--policy.type=caril", "--policy.backbone=resnet9000", "--policy.push_to_hub=false",
+         "--dataset.repo_id=local/none", f"--dataset.root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'out'}"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "--policy.backbone is 'resnet9000'; choose one of resnet50, resnet18, pilotnet" in result.stderr
+    assert "Couldn't instantiate" not in result.stderr
+    assert not (tmp_path / "none").exists() and not (tmp_path / "out").exists()  # no dataset loaded, nothing written
+    assert time.perf_counter() - started < 60
+
+
+@pytest.mark.parametrize(
+    ("flag", "message"),
+    [
+        ("--policy.correction_tau=1.5", r"--policy.correction_tau must be in (0, 1], got 1.5"),
+        ("--policy.num_bins=1", "--policy.num_bins must be at least 2, got 1"),
+        ("--policy.dropout=1.5", "--policy.dropout must be in [0, 1), got 1.5"),
+    ],
+)
+def test_lerobot_train_parses_our_config_errors_through_draccus(flag, message):
+    """The parse lerobot-train runs first (its failures print as "error: <message>")."""
+    with pytest.raises(DecodingError) as error:
+        draccus.parse(TrainPipelineConfig, args=["--policy.type=caril", flag, "--dataset.repo_id=local/x"])
+    assert message in str(error.value)
 
 
 def test_checkpoint_records_the_policy_the_scheduler_and_the_datasets_steering_units(trained):
@@ -77,14 +132,32 @@ def test_checkpoint_reloads_identically_with_from_pretrained_and_make_policy(tra
     assert torch.equal(direct.last_step.probs, factory.last_step.probs)
     loss, _ = factory.forward({**batch, ACTION: torch.stack([f[ACTION] for f in frames])})
     assert torch.isfinite(loss)
+    one_channel = {IMAGE: torch.stack([f[IMAGE] for f in frames])[:, :1]}
+    with pytest.raises(ValueError, match=r"shape \(B, 3, 64, 64\), got \(8, 1, 64, 64\)"):
+        preprocessor(one_channel)  # the saved pipeline checks the image before normalising it
 
 
-def test_resume_continues_the_schedule(trained):
-    config_path = trained / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    lerobot_train(f"--config_path={config_path}", "--resume=true", "--steps=9")
-    scheduler = json.loads((trained / "checkpoints" / "000009" / "training_state" / "scheduler_state.json").read_text())
+def test_resume_continues_the_schedule(resumed):
+    scheduler = json.loads((resumed / "checkpoints" / "000009" / "training_state" / "scheduler_state.json").read_text())
     assert scheduler["last_epoch"] == 9
     assert scheduler["_last_lr"][0] == pytest.approx(1e-3 * 0.96 ** (9 / 10))
+
+
+def test_training_on_the_cpu_is_deterministic(trained, uninterrupted):
+    """Two runs from the same seed agree bit for bit, so a resumed run that differs has lost state."""
+    for step in (3, 6):
+        first, second = weights(trained, step), weights(uninterrupted, step)
+        assert all(torch.equal(first[key], second[key]) for key in first)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="LeRobot 0.6.1: accelerate's DataLoaderShard.set_epoch(0) rewinds the resumed EpisodeAwareSampler to "
+    "epoch 0, and the new DataLoader iterator draws its base seed from the just-restored torch RNG (README: Resume)",
+)
+def test_a_resumed_run_matches_an_uninterrupted_one(resumed, uninterrupted):
+    first, second = weights(resumed, 9), weights(uninterrupted, 9)
+    assert all(torch.equal(first[key], second[key]) for key in first)
 
 
 @pytest.mark.parametrize("name", ["train_quickstart.json", "train_paper.json"])
