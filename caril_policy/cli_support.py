@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -79,6 +80,8 @@ def run_command(
     ``output_flags`` name where the command writes: the path reported when the error carries none (a full
     disk fails a ``write()``, which names no file).
     """
+    _FIRST_IMAGE_WRITE_ERROR.seen = False
+    logging.getLogger("lerobot.datasets.image_writer").addFilter(_FIRST_IMAGE_WRITE_ERROR)
     try:
         return main(argv)
     except Exception as error:
@@ -89,25 +92,43 @@ def run_command(
         return 1
 
 
+class _FirstErrorOnly(logging.Filter):
+    """Lets only the first error through: LeRobot's image writer logs every image it fails to write and carries
+    on, so a full disk would print one line per frame before the one sentence."""
+
+    seen = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.ERROR:
+            return True
+        first, self.seen = not self.seen, True
+        return first
+
+
+_FIRST_IMAGE_WRITE_ERROR = _FirstErrorOnly()
+
+
 def describe_failure(error: BaseException, argv: Sequence[str], output_flags: Sequence[str]) -> str | None:
     """One sentence for the first OSError or :class:`BrokenFileError` in ``error``'s chain, else None."""
     while error is not None and not isinstance(error, OSError | BrokenFileError):
         error = error.__cause__ or error.__context__
     if error is None:
         return None
-    if isinstance(error, BrokenFileError) or error.errno is None:
+    # Hugging Face datasets checks the free space itself and raises a bare OSError saying so.
+    code = errno.ENOSPC if str(error).startswith("Not enough disk space") else getattr(error, "errno", None)
+    if code is None:
         return str(error)
     path = error.filename or next(filter(None, (_flag_value(argv, flag) for flag in output_flags)), None)
     where = str(path) if path is not None else "the output path (" + "/".join(output_flags) + ")"
-    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+    if code in (errno.ENOSPC, errno.EDQUOT):
         return f"no space left on the disk of {where}: free some space there or write elsewhere"
-    if error.errno == errno.EROFS:
+    if code == errno.EROFS:
         return f"{where} is on a read-only file system: choose a writable location"
-    if error.errno in (errno.EACCES, errno.EPERM):
+    if code in (errno.EACCES, errno.EPERM):
         return f"permission denied for {where}: fix its permissions or choose another location"
-    if error.errno == errno.ENOTDIR:
+    if code == errno.ENOTDIR:
         return f"{where}: part of this path is a regular file, not a directory; choose another path"
-    if error.errno == errno.ENOENT:
+    if code == errno.ENOENT:
         return f"{where} does not exist: check the path"
     return f"{where}: {error.strerror or error}"
 

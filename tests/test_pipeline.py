@@ -1,6 +1,5 @@
 """The whole pipeline through its real commands: caril-collect -> caril-prepare -> lerobot-train -> caril-eval."""
 
-import contextlib
 import errno
 import json
 import os
@@ -163,7 +162,7 @@ def mount_tmpfs(tmp_path):
         subprocess.run(["umount", str(path)], check=True)
 
 
-def output_that_fails(kind: str, tmp_path: Path, mount_tmpfs) -> tuple[Path, str]:
+def output_that_fails(kind: str, command: str, tmp_path: Path, mount_tmpfs) -> tuple[Path, str]:
     """An output path that fails the way ``kind`` says, and the hint the message must give."""
     if kind == "read_only":
         if os.geteuid() != 0:  # root writes through permission bits, so root gets a read-only file system
@@ -171,9 +170,9 @@ def output_that_fails(kind: str, tmp_path: Path, mount_tmpfs) -> tuple[Path, str
             return tmp_path / "locked" / "out", "permission denied for"
         return mount_tmpfs("read_only", "ro,size=1m") / "out", "is on a read-only file system"
     if kind == "full_disk":
-        disk = mount_tmpfs("full", "size=16k")
-        with contextlib.suppress(OSError), open(disk / "filler", "wb") as filler:
-            filler.write(b"\0" * 64 * 1024)  # fill it up: every later write fails with ENOSPC
+        disk = mount_tmpfs("full", "size=64k")
+        free = 12 if command == "caril-collect" else 4  # KiB: enough for caril-collect to fail writing frames
+        (disk / "filler").write_bytes(b"\0" * (64 - free) * 1024)
         return disk / "out", "no space left on the disk of"
     (tmp_path / "a_file").write_text("not a directory")
     return tmp_path / "a_file" / "out", "part of this path is a regular file, not a directory"
@@ -182,9 +181,9 @@ def output_that_fails(kind: str, tmp_path: Path, mount_tmpfs) -> tuple[Path, str
 @pytest.mark.parametrize("kind", ["read_only", "full_disk", "through_a_file"])
 @pytest.mark.parametrize("command", ["caril-collect", "caril-prepare", "caril-eval", "caril-hub"])
 def test_system_failures_end_in_one_sentence_and_leave_no_output(
-    command, kind, pipeline, tmp_path, mount_tmpfs, monkeypatch, capsys
+    command, kind, pipeline, tmp_path, mount_tmpfs, monkeypatch, capsys, caplog
 ):
-    out, hint = output_that_fails(kind, tmp_path, mount_tmpfs)
+    out, hint = output_that_fails(kind, command, tmp_path, mount_tmpfs)
     monkeypatch.setattr(sys, "argv", [command, *map(str, failing_args(command, pipeline.parent, out))])
     script = getattr(cli_support, command.replace("-", "_"))  # what the console script runs
     assert script() == 1
@@ -193,6 +192,7 @@ def test_system_failures_end_in_one_sentence_and_leave_no_output(
     assert last.startswith(f"{command}: ") and hint in last, err[-2000:]
     assert str(out.parent) in last and last.endswith("(set CARIL_DEBUG=1 to see the traceback)")
     assert "Traceback" not in err
+    assert len([r for r in caplog.records if "Error writing image" in r.getMessage()]) <= 1  # not one per frame
     assert not out.exists()  # nothing half-written where the output belongs
 
 
