@@ -23,7 +23,9 @@ from caril_policy.data.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_d
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
 from caril_policy.data.metadata import read_caril_metadata, write_text_atomic
 
+# What ``pull`` downloaded into a root, kept beside huggingface_hub's own download records (never uploaded).
 PULL_RECORD = ".cache/huggingface/caril-hub-pull.json"
+
 # Hub license identifiers accepted by --license (https://huggingface.co/docs/hub/repositories-licenses).
 LICENSES = (
     "apache-2.0",
@@ -152,13 +154,11 @@ def validate_pull(args: argparse.Namespace) -> str:
 
 
 def pull_record_path(root: Path) -> Path:
-    """Where ``pull`` records what it downloaded: beside huggingface_hub's own download records, which no
-    upload sends to the Hub."""
     return Path(root) / PULL_RECORD
 
 
-def record_pull(root: Path, repo_id: str, revision: str | None) -> None:
-    """Record that ``root`` holds ``repo_id`` (at ``revision``, None: LeRobot's default) as pulled from the Hub."""
+def record_pull(root: Path, repo_id: str, revision: str) -> None:
+    """Record that ``root`` holds ``repo_id`` at ``revision`` as pulled from the Hub."""
     path = pull_record_path(root)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"repo_id": repo_id, "revision": revision}) + "\n")
@@ -181,7 +181,7 @@ def check_pulled_from(root: Path, repo_id: str, revision: str | None) -> None:
         raise UsageError(f"--root {root} holds {record.get('repo_id')}, not {repo_id}; {replace}")
     if revision is not None and record.get("revision") != revision:
         raise UsageError(
-            f"--root {root} holds {repo_id} at revision {record.get('revision') or 'default'}, not {revision}; "
+            f"--root {root} holds {repo_id} at revision {record.get('revision')}, not {revision}; "
             "pass --overwrite to download that revision, or choose another --root"
         )
 
@@ -206,7 +206,7 @@ def pull(args: argparse.Namespace, state: str) -> None:
         remove_dataset_dir(args.root)
     dataset = LeRobotDataset(args.repo_id, root=args.root, revision=args.revision)
     if state == "download":
-        record_pull(args.root, args.repo_id, args.revision)
+        record_pull(args.root, args.repo_id, dataset.revision)  # the revision LeRobot resolved, e.g. v3.0
     how = "already complete, loaded without downloading" if state == "complete" else "downloaded"
     print(
         f"{args.repo_id}: {dataset.meta.total_frames} frames, {dataset.meta.total_episodes} episodes at "
