@@ -9,18 +9,27 @@ match the data the policy was trained on (the defaults are :class:`~caril_policy
 in ``caril-collect``).
 """
 
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, fields
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES
 
+from caril_policy.cli_support import ConfigError
 from caril_policy.sim.driving_env import ENV_ID, default_max_steps
 from caril_policy.sim.roads import build_route, check_town_and_route
 from caril_policy.sim.world import World
 
 ENV_TYPE = "caril_driving"
 _DEFAULT = World()
+# The world's settings whose config field (--env.<field>) is named differently.
+_RENAMED = {
+    "route": "task",
+    "image_size": "image_height/--env.image_width",
+    "policy_frequency": "fps",
+    "max_steps": "episode_length",
+}
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
@@ -47,8 +56,14 @@ class CarilDrivingEnvConfig(EnvConfig):
     episode_length: int | None = None
 
     def __post_init__(self) -> None:
-        check_town_and_route(self.town, self.task)
-        world = self.world  # validates every setting
+        try:
+            check_town_and_route(self.town, self.task)
+            world = self.world  # validates every setting
+        except ValueError as error:
+            names = ["town", "route", *(f.name for f in fields(World))]
+            pattern = r"\b(" + "|".join(names) + r")\b"
+            message = re.sub(pattern, lambda m: "--env." + _RENAMED.get(m[1], m[1]), str(error), count=1)
+            raise ConfigError(f"--env.type={ENV_TYPE}: {message}") from None
         pixels = f"pixels/{world.camera}"
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(1,)),
@@ -58,8 +73,8 @@ class CarilDrivingEnvConfig(EnvConfig):
 
     @property
     def world(self) -> World:
-        steps = self.episode_length or default_max_steps(build_route(self.town, self.task).length, self.speed, self.fps)
-        return World(
+        """The env's settings; the time limit from the route's length unless ``episode_length`` is set."""
+        world = World(
             image_size=(self.image_height, self.image_width),
             camera=self.camera,
             palette=self.palette,
@@ -71,7 +86,12 @@ class CarilDrivingEnvConfig(EnvConfig):
             initial_heading=self.initial_heading,
             disturbance_sigma=self.disturbance_sigma,
             disturbance_theta=self.disturbance_theta,
-            max_steps=steps,
+            max_steps=self.episode_length,
+        )
+        if world.max_steps is not None:
+            return world
+        return world.replace(
+            max_steps=default_max_steps(build_route(self.town, self.task).length, self.speed, self.fps)
         )
 
     @property
