@@ -44,6 +44,10 @@ def pipeline(tmp_path_factory) -> Path:
         "--image-size", 64, "--workers", 2,
     )  # fmt: skip
     run(
+        "caril-collect", "--output", work / "shifted", "--scenarios", "held_out", "--episodes", 2, "--max-steps", 40,
+        "--image-size", 64, "--workers", 1, "--steering-range", 30,
+    )  # fmt: skip
+    run(
         "caril-prepare",
         "--input",
         work / "raw",
@@ -62,16 +66,24 @@ def pipeline(tmp_path_factory) -> Path:
             f"--output_dir={work / 'train' / f'seed_{seed}'}",
             f"--seed={seed}", "--steps=4", "--save_freq=2", "--batch_size=16", "--log_freq=2",
         )  # fmt: skip
-    run("caril-eval", *eval_args(work / "eval"), "--checkpoints", "first,last")
+    run("caril-eval", *eval_args(work, work / "eval"), "--checkpoints", "first,last")
     return work / "eval"
 
 
-def eval_args(output: Path) -> list[str]:
+def eval_args(work: Path, output: Path) -> list[str]:
     """caril-eval's arguments for the pipeline's two runs, every arm, a validation and a shifted set."""
-    work = output.parent
     runs = [str(arg) for seed in (1, 2) for arg in ("--train-dir", work / "train" / f"seed_{seed}")]
     sets = ["--val-dataset", str(work / "raw"), "--offline-set", f"held_out={work / 'shifted'}"]
-    return [*runs, *sets, "--arms", ",".join(ARM_NAMES), "--output", str(output), *map(str, EVAL_ARGS)]
+    handover = [
+        "--handover-scores",
+        "entropy,ensemble_std",
+        "--handover-rates",
+        "0.2",
+        "--handover-conditions",
+        "nominal",
+    ]
+    arms = ["--arms", ",".join(ARM_NAMES), *handover]
+    return [*runs, *sets, *arms, "--output", str(output), *map(str, EVAL_ARGS)]
 
 
 def train_dirs(pipeline: Path) -> list[str]:
@@ -132,6 +144,25 @@ def test_results_hold_uncertainty_quality_calibration_and_failure_prediction(pip
     assert "Is the confidence any good?" in report and "the best error detector is" in report
 
 
+def test_results_hold_the_hand_over_curve(pipeline):
+    results = json.loads((pipeline / "results.json").read_text())
+    assert results["setup"]["handover_condition"] == "nominal"
+    assert set(results["handover"]) == {"entropy", "ensemble_std", "random"}
+    for score, by_rate in results["handover"].items():
+        entry = by_rate["0.2"]
+        assert {"interventions_per_km", "expert_share", "departure_rate", "ci95"} <= set(entry), score
+        assert 0.0 <= entry["expert_share"]["mean"] <= 1.0
+    assert results["handover"]["ensemble_std"]["0.2"]["n_trials"] == 3  # shared by the runs: driven once
+    assert "handover:entropy:0.2" not in results["conditions"]["paper"]["arms"]  # only where asked
+    paired = results["conditions"]["nominal"]["paired"]
+    assert (
+        "handover:entropy:0.2__vs__handover:random:0.2" in paired and "regression__vs__handover:entropy:0.2" in paired
+    )
+    assert not any(key.startswith("caril__vs__handover") for key in paired)
+    report = (pipeline / "report.md").read_text()
+    assert "Hand-over to the expert" in report and "figures/handover.png" in report
+
+
 def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
     trials = pd.read_csv(pipeline / "trials.csv")
     # 2 runs x 2 checkpoints x (3 + 3 scenarios) x 3 arms
@@ -148,7 +179,7 @@ def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
 
 def test_the_same_inputs_give_a_byte_identical_results_json(pipeline, tmp_path):
     again = tmp_path / "again"
-    eval_cli.main([*eval_args(again), "--checkpoints", "first,last"])
+    eval_cli.main([*eval_args(pipeline.parent, again), "--checkpoints", "first,last"])
     assert (again / "results.json").read_bytes() == (pipeline / "results.json").read_bytes()
 
 

@@ -105,8 +105,8 @@ def _generators(seeds: list[int], device, word: int | None = None) -> list[torch
 class CarilArm:
     """The CARIL network through ``select_action``: the correction on (``"sampled"`` / ``"expected"``,
     at a given temperature) or off; ``steer="class_expectation"`` steers with the classification head's
-    expected bin centre instead. Logs CARIL's scores and, as a monitor, the MC-dropout std (from a
-    stream of its own, so it never changes the action)."""
+    expected bin centre instead. Logs CARIL's scores and, with ``monitor_mc``, the MC-dropout std as a
+    monitor (a second encoder pass; masks from a stream of its own, so it never changes the action)."""
 
     def __init__(
         self,
@@ -116,9 +116,10 @@ class CarilArm:
         temperature: float | None = None,
         steer: str = "policy",
         mc_passes: int = MC_PASSES,
+        monitor_mc: bool = False,
     ):
         self.loaded, self.correction, self.mode, self.temperature = loaded, correction, mode, temperature
-        self.steer, self.mc_passes = steer, mc_passes
+        self.steer, self.mc_passes, self.monitor_mc = steer, mc_passes, monitor_mc
         self.generators: list[torch.Generator] = []
         self.mc_generators: list[torch.Generator] = []
 
@@ -144,12 +145,13 @@ class CarilArm:
         if self.steer == "class_expectation":
             raw = to_action_units(step.probs @ bin_centers(policy.bin_edges), scale).unsqueeze(1)
         action = self.loaded.postprocessor(raw).numpy()
-        passes, _ = mc_dropout(
-            policy.model, batch[policy.image_key], self.mc_passes, [self.mc_generators[r] for r in rows] + pad
-        )
         scores = single_pass_scores(step.regression, step.correction, policy.bin_edges)
         diagnostics = _diagnostics(step.regression, step.correction, raw[:, 0], scale)
-        diagnostics |= {"disagreement": scores["disagreement"], "mc_std": passes.std(dim=0, correction=0)}
+        diagnostics["disagreement"] = scores["disagreement"]
+        if self.monitor_mc:
+            generators = [self.mc_generators[r] for r in rows] + pad
+            passes, _ = mc_dropout(policy.model, batch[policy.image_key], self.mc_passes, generators)
+            diagnostics["mc_std"] = passes.std(dim=0, correction=0)
         return action, _numpy(diagnostics) | {"policy_action": action[:, 0]}
 
 
@@ -260,8 +262,8 @@ ARMS: dict[str, ArmSpec] = {
         ),
         ArmSpec(
             "regression",
-            "the same network's regression head alone (correction off)",
-            lambda c: CarilArm(c.loaded, correction=False, mc_passes=c.mc_passes),
+            "the same network's regression head alone (correction off); monitors the MC-dropout std",
+            lambda c: CarilArm(c.loaded, correction=False, mc_passes=c.mc_passes, monitor_mc=True),
         ),
         ArmSpec(
             "caril_calibrated",
@@ -317,7 +319,10 @@ def _handover_spec(name: str) -> ArmSpec:
         raise ValueError(f"the target intervention rate in {name!r} must be in (0, 1)")
 
     def build(c: ArmContext) -> Arm:
-        base = EnsembleArm(c.runs) if score == "ensemble_std" else CarilArm(c.loaded, False, mc_passes=c.mc_passes)
+        if score == "ensemble_std":
+            base = EnsembleArm(c.runs)
+        else:
+            base = CarilArm(c.loaded, False, mc_passes=c.mc_passes, monitor_mc=score == "mc_std")
         if score == RANDOM_SCORE:
             threshold = 1.0 - rate
         elif c.validation is None:

@@ -216,7 +216,7 @@ def validate(args) -> dict:
         raise UsageError(str(error)) from error
     if args.handover_hold < 1:
         raise UsageError(f"--handover-hold must be at least 1, got {args.handover_hold}")
-    if set(handover_conditions) - {c.name for c in conditions}:
+    if handover_arms(args) and set(handover_conditions) - {c.name for c in conditions}:
         raise UsageError(f"--handover-conditions {list(handover_conditions)} must be among --conditions")
     if not conditions or not arms:
         raise UsageError("--conditions and --arms must name at least one each")
