@@ -9,8 +9,8 @@ import pytest
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
 
-from caril_policy.sim import World
 from caril_policy.cli_support import ConfigError
+from caril_policy.sim import World
 from tests.synthetic import pilotnet_policy
 
 BIN = Path(sys.executable).parent
