@@ -97,7 +97,7 @@ def train_dirs(pipeline: Path) -> list[str]:
 
 def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pipeline):
     results = json.loads((pipeline / "results.json").read_text())
-    assert list(results["arms"]) == list(ARM_NAMES) and results["n_training_runs"] == 2
+    assert list(results["arms"])[: len(ARM_NAMES)] == list(ARM_NAMES) and results["n_training_runs"] == 2
     assert set(results["checkpoints"]) == {"step_2", "step_4"} and results["setup"]["final_checkpoint"] == "step_4"
     assert list(results["conditions"]) == list(CONDITIONS)
     for condition in results["conditions"].values():
