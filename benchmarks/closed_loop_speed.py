@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from untrained_policy import untrained_policy
 
-from caril_policy.evaluation.arms import ARMS, LoadedPolicy
+from caril_policy.evaluation.arms import ARMS, ArmContext, LoadedPolicy
 from caril_policy.evaluation.experiment import stream_seed, trial_metrics
 from caril_policy.evaluation.rollout import run_trials
 from caril_policy.sim import CarilDrivingEnv, World, paper_scenarios
@@ -42,7 +42,8 @@ def env_alone(world: World, steps: int) -> float:
 def closed_loop(loaded: LoadedPolicy, world: World, trials: int) -> tuple[float, list, float]:
     scenarios = paper_scenarios("town_b", trials, routes=("straight",))
     start = time.perf_counter()
-    done = run_trials(ARMS["caril"].build(loaded), scenarios, world, [stream_seed(s, "caril", 0) for s in scenarios])
+    arm = ARMS["caril"].build(ArmContext(loaded))
+    done = run_trials(arm, scenarios, world, [stream_seed(s, "caril", 0) for s in scenarios])
     seconds = time.perf_counter() - start
     return sum(len(t.steps) for t in done) / seconds, done, seconds / trials
 
@@ -64,7 +65,7 @@ def main() -> None:
         single, (trial,), single_trial_seconds = closed_loop(loaded, world, 1)
         batched, _, _ = closed_loop(loaded, world, 10)
         start = time.perf_counter()
-        trial_metrics(trial, N_POINTS)
+        trial_metrics(trial, N_POINTS, world.policy_frequency)
         metrics = time.perf_counter() - start
         print(
             f"{backbone:9} {size:4d} {alone:10.0f} {single:12.0f} {single / alone:6.2f} {batched:13.0f}"

@@ -5,9 +5,10 @@ import pandas as pd
 import pytest
 import torch
 
-from caril_policy.evaluation.arms import ARMS, LoadedPolicy
+from caril_policy.evaluation.arms import ARMS, ArmContext, LoadedPolicy
 from caril_policy.evaluation.experiment import (
     DRIVING_METRICS,
+    HANDOVER_METRICS,
     arm_statistics,
     paired_arms,
     stream_seed,
@@ -68,6 +69,7 @@ def _trials_frame(departures: dict[str, list[int]], frechet: dict[str, list[floa
                 | {"departure": float(departed), "completed": not departed, "frechet": frechet[arm][i]}
                 | {m: 0.5 for m in SHAPE_METRICS if m != "frechet"}
                 | {m: 0.5 for m in DRIVING_METRICS if m != "departure"}
+                | {m: 0.0 for m in HANDOVER_METRICS}
             )
     return pd.DataFrame(rows)
 
@@ -120,9 +122,9 @@ def _seeds(scenarios, arm="caril", run=0):
 def test_trials_log_the_arms_diagnostics_and_share_scenarios_across_arms(steering_policy):
     scenarios = paper_scenarios("town_b", trials=3, routes=("one_turn",), base_seed=3)
     disturbed = WORLD.replace(disturbance_sigma=0.1)
-    plain = ARMS["regression"].build(steering_policy)
+    plain = ARMS["regression"].build(ArmContext(steering_policy))
     without = run_trials(plain, scenarios, disturbed, _seeds(scenarios), record_frames_of=1)
-    with_ = run_trials(ARMS["caril"].build(steering_policy), scenarios, disturbed, _seeds(scenarios))
+    with_ = run_trials(ARMS["caril"].build(ArmContext(steering_policy)), scenarios, disturbed, _seeds(scenarios))
     assert steering_policy.policy.config.correction_enabled  # arms never change the config
     for a, b in zip(without, with_, strict=True):
         assert a.seed == b.seed
@@ -140,7 +142,7 @@ def test_trials_log_the_arms_diagnostics_and_share_scenarios_across_arms(steerin
 def test_a_trial_gives_the_same_log_alone_and_in_batches_of_any_size(uncertain_policy):
     scenarios = draw_scenarios("train", 12)
     world = WORLD.replace(disturbance_sigma=0.1, max_steps=60)
-    arm = ARMS["caril"].build(uncertain_policy)
+    arm = ARMS["caril"].build(ArmContext(uncertain_policy))
     batch = run_trials(arm, scenarios, world, _seeds(scenarios))
     assert (batch[5].steps["case"] == 4).all()  # the sampled case-4 jitter draws from the trial's stream
     assert len({len(trial.steps) for trial in batch}) > 1  # trials leave the batch at different steps
@@ -153,9 +155,9 @@ def test_a_trial_gives_the_same_log_alone_and_in_batches_of_any_size(uncertain_p
 
 def test_trial_metrics_of_a_departure(steering_policy):
     scenarios = paper_scenarios("town_b", trials=1, routes=("one_turn",))
-    (trial,) = run_trials(ARMS["caril"].build(steering_policy), scenarios, WORLD, _seeds(scenarios))
+    (trial,) = run_trials(ARMS["caril"].build(ArmContext(steering_policy)), scenarios, WORLD, _seeds(scenarios))
     assert trial.off_road and not trial.goal_reached  # steering hard right leaves the lane
-    metrics = trial_metrics(trial, 100)
+    metrics = trial_metrics(trial, 100, fps=10)
     assert metrics["departure"] == 1.0 and not metrics["completed"]
     assert metrics["case2_share"] == 1.0 and 0 < metrics["completion"] < 0.5
     assert metrics["max_abs_lateral"] > 1.0 and metrics["frechet"] > 10
