@@ -170,16 +170,17 @@ def test_results_hold_the_hand_over_curve(pipeline):
 
 def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
     trials = pd.read_csv(pipeline / "trials.csv")
-    # 2 runs x 2 checkpoints x (3 + 3 scenarios) x 3 arms
-    assert len(trials) == 2 * 2 * 6 * 3
+    # per checkpoint (2): 6 arms x 2 runs x (3 + 3 scenarios), the shared ensemble once, and in nominal only
+    # the hand-over arms (entropy and random per run, ensemble_std shared)
+    assert len(trials) == 2 * (6 * 2 * 6 + 6 + (2 * 2 + 1) * 3)
     for log in trials["log"]:
         steps = pd.read_csv(pipeline / log)
         assert tuple(steps.columns) == STEP_COLUMNS and len(steps) > 0
         assert steps["case"].between(1, 4).all()
-    scenarios = trials.groupby("arm")["scenario"].apply(lambda s: sorted(set(s)))
-    assert all(s == scenarios["caril"] for s in scenarios)
-    first_steps = trials.groupby(["scenario", "run", "checkpoint"])["seed"].nunique()
-    assert (first_steps == 1).all()
+    for _, condition in trials.groupby("condition"):
+        scenarios = condition.groupby("arm")["scenario"].apply(lambda s: sorted(set(s)))
+        assert all(s == scenarios["caril"] for s in scenarios)
+    assert (trials.groupby(["scenario", "run", "checkpoint"])["seed"].nunique() == 1).all()
 
 
 def test_the_same_inputs_give_a_byte_identical_results_json(pipeline, tmp_path):

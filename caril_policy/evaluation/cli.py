@@ -158,9 +158,7 @@ def resolve_runs(args) -> dict[str, dict[str, str]]:
 
     for train_dir in args.train_dir:
         add(train_dir.resolve().name, _train_dir_checkpoints(train_dir, args.checkpoints))
-    for path in args.checkpoint:
-        if not (Path(path) / "config.json").is_file():
-            raise UsageError(f"--checkpoint {path}: no config.json there (give a pretrained_model directory)")
+    for path in args.checkpoint:  # a missing one is named by CarilConfig.from_pretrained in validate()
         add(Path(path).parent.name if Path(path).name == "pretrained_model" else Path(path).name, {"final": path})
     if not runs:
         raise UsageError("give at least one --train-dir or --checkpoint")

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from caril_policy.evaluation.arms import HANDOVER, ArmContext, aliased, arm_spec
+from caril_policy.evaluation.arms import HANDOVER, SHARED_RUN, ArmContext, aliased, arm_spec
 from caril_policy.evaluation.conditions import Condition
 from caril_policy.evaluation.handover import RANDOM_SCORE, handover_metrics
 from caril_policy.evaluation.rollout import Trial, run_trials
@@ -281,7 +281,7 @@ def condition_results(trials: pd.DataFrame, arms: tuple[str, ...], condition: Co
         "description": condition.description,
         "suite": condition.suite,
         "n_scenarios": int(trials["scenario"].nunique()),
-        "n_training_runs": int(trials["run"].nunique()),
+        "n_training_runs": int(trials.loc[trials["run"] != SHARED_RUN, "run"].nunique()),
         "arms": statistics,
         "routes": {
             route: aliased({arm: summarize(group[group["arm"] == arm]) for arm in arms})

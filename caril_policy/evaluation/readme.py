@@ -14,9 +14,19 @@ import shutil
 import sys
 from pathlib import Path
 
-from caril_policy.evaluation.report import departures_table, findings, paired_table, runs_table, spread_line
+from caril_policy.evaluation.report import (
+    calibration_table,
+    departures_table,
+    findings,
+    handover_findings,
+    handover_table,
+    paired_table,
+    runs_table,
+    spread_line,
+    uncertainty_findings,
+)
 
-FIGURES = ("departures.png", "scenarios.png")
+FIGURES = ("departures.png", "scenarios.png", "auroc.png", "reliability.png")
 
 
 def _marker(name: str, end: str) -> str:
@@ -32,9 +42,9 @@ def _timing(timing: dict | None) -> str:
     return f"Wall time on this machine: **{minutes(timing['total'])}**{install} ({stages})."
 
 
-def _worst_condition(conditions: dict, arms: list[str]) -> str:
+def _worst_condition(conditions: dict) -> str:
     """The condition with the most departures over all arms (its figures are shown)."""
-    return max(conditions, key=lambda c: sum(conditions[c]["arms"][a]["departures"] for a in arms))
+    return max(conditions, key=lambda c: sum(conditions[c]["arms"][a]["departures"] for a in conditions[c]["arms"]))
 
 
 def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
@@ -42,8 +52,10 @@ def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
     timing_path = run_dir / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else None
     setup, arms, conditions = results["setup"], list(results["arms"]), results["conditions"]
-    worst = _worst_condition(conditions, arms)
+    worst = _worst_condition(conditions)
     shown = [*FIGURES, f"trajectories_{worst}.png", f"confidence_{worst}.png"]
+    if results["handover"]:
+        shown.append("handover.png")
     docs.mkdir(parents=True, exist_ok=True)
     for figure in shown:
         shutil.copyfile(run_dir / "eval" / "figures" / figure, docs / figure)
@@ -71,8 +83,25 @@ def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
         "",
         *runs_table(conditions, arms),
         "",
-        *links,
+        "Is the confidence any good? Error detection (AUROC of flagging a regression error above one bin, "
+        "interval over runs) and calibration before / after temperature scaling:",
+        "",
+        *uncertainty_findings(results["uncertainty"]),
+        "",
+        *calibration_table(results["calibration"]),
+        "",
     ]
+    condition = setup.get("handover_condition")
+    if condition:
+        lines += [
+            f"Hand-over to the expert in `{condition}`:",
+            "",
+            *handover_findings(condition, results["handover"], conditions[condition]["paired"]),
+            "",
+            *handover_table(results["handover"]),
+            "",
+        ]
+    lines += links
     if len(setup["checkpoints"]) > 1:
         early = results["checkpoints"][setup["checkpoints"][0]]["conditions"]
         lines += [
