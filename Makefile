@@ -9,8 +9,8 @@ DEMO_STEPS ?= 1500
 DEMO_RUNS ?= 3
 DEMO_SCENARIOS ?= 30
 DEMO_CHECKPOINTS ?= last
-DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,classification_only,mc_dropout,ensemble
-DEMO_HANDOVER ?= --handover-scores one_minus_max_p,entropy,mc_std,ensemble_std --handover-rates 0.05,0.2
+DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,mc_dropout,ensemble
+DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
 # With DEMO_REGRESSION_ONLY=1: a second training configuration (classification loss weight 0) per seed.
@@ -84,7 +84,7 @@ demo: $(STAMP)
 
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=6000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
-		DEMO_CHECKPOINTS=first,last DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),regression_only \
+		DEMO_CHECKPOINTS=first,last DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.02,0.05,0.1,0.2"
 

@@ -20,7 +20,7 @@ from caril_policy.sim import CarilDrivingEnv, Scenario, World
 # Per-step columns of a trial log; the state columns describe the car when the action was chosen (the
 # state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress,
 # final_lateral_offset).
-CHUNK = 16  # observations per policy call (see _act_in_chunks)
+CHUNK = 32  # observations per policy call (see _act_in_chunks)
 STEP_COLUMNS = ("step", "x", "y", "heading", "lateral_offset", "progress", *DIAGNOSTICS, "applied_action")
 
 

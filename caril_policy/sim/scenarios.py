@@ -11,11 +11,11 @@ Distributions (uniform draws; S = straight [m], turns as (radius [m], arc [deg])
 ==========  ==========  =====  ===========  ==========  ============  ====================================
 name        lane width  turns  radius       arc         straights     meaning
 ==========  ==========  =====  ===========  ==========  ============  ====================================
-train       3.0-3.5 m   1-3    20-50 m      45-110 deg  15-50 m       what towns a/b cover; recorded
+train       3.0-3.5 m   1-3    20-50 m      45-110 deg  15-35 m       what towns a/b cover; recorded
 held_out    3.5-4.0 m   2-3    14-19 m      60-120 deg  10-30 m       tighter, wider, shorter: never recorded
 ==========  ==========  =====  ===========  ==========  ============  ====================================
 
-Every route starts with a straight of 20-40 m, alternates turn and straight, and ends with a straight.
+Every route starts with a straight of 15-30 m, alternates turn and straight, and ends with a straight.
 A turn's direction is a fair coin, flipped when keeping it would turn the road by more than 150 deg in
 all (so a road never crosses itself). A 14 m radius needs about 20 deg of steering at the car's 5 m
 length: the demo's 30 deg steering range keeps every held-out road drivable with room to recover.
@@ -33,7 +33,7 @@ from caril_policy.sim.roads import RouteSpec, Straight, Turn, town_route
 PAPER_ROUTES = ("straight", "one_turn", "two_turn")
 TURN_COUNT_NAMES = {0: "straight", 1: "one_turn", 2: "two_turn", 3: "three_turn"}
 MAX_TOTAL_TURN = 150.0  # [deg]
-LEAD_STRAIGHT = (20.0, 40.0)  # [m]
+LEAD_STRAIGHT = (15.0, 30.0)  # [m]
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ DISTRIBUTIONS: dict[str, ScenarioDistribution] = {
     d.name: d
     for d in (
         ScenarioDistribution(
-            "train", "random roads like towns a and b (recorded)", (3.0, 3.5), (1, 3), (20, 50), (45, 110), (15, 50)
+            "train", "random roads like towns a and b (recorded)", (3.0, 3.5), (1, 3), (20, 50), (45, 110), (15, 35)
         ),
         ScenarioDistribution(
             "held_out",
