@@ -1,24 +1,37 @@
 """CARIL for LeRobot: confidence-aware regression in imitation learning for driving.
 
-Importing this package registers the "caril" policy, the "exponential_decay" LR scheduler, the
-driving world's gym id and its LeRobot env config.
+The names below load on first use, so the ``caril-*`` commands start without torch or LeRobot.
+:func:`register` (run when LeRobot imports the plugin ``lerobot_policy_caril``) registers the "caril"
+policy, the "exponential_decay" LR scheduler, the driving world's gym id and its LeRobot env type
+``caril_driving``; importing :mod:`caril_policy.configuration_caril` alone registers the policy and the
+scheduler, :mod:`caril_policy.sim.lerobot_env` the env.
 """
 
-from caril_policy import sim
-from caril_policy.configuration_caril import CarilConfig
-from caril_policy.correction import CorrectionResult, correct_steering
-from caril_policy.modeling_caril import CarilNet, CarilPolicy, CarilStep
-from caril_policy.processor_caril import make_caril_pre_post_processors
-from caril_policy.scheduler import ExponentialDecaySchedulerConfig
+import importlib
 
-__all__ = [
-    "CarilConfig",
-    "CarilNet",
-    "CarilPolicy",
-    "CarilStep",
-    "CorrectionResult",
-    "ExponentialDecaySchedulerConfig",
-    "correct_steering",
-    "make_caril_pre_post_processors",
-    "sim",
-]
+_EXPORTS = {
+    "CarilConfig": "caril_policy.configuration_caril",
+    "CarilNet": "caril_policy.modeling_caril",
+    "CarilPolicy": "caril_policy.modeling_caril",
+    "CarilStep": "caril_policy.modeling_caril",
+    "CorrectionResult": "caril_policy.correction",
+    "ExponentialDecaySchedulerConfig": "caril_policy.scheduler",
+    "correct_steering": "caril_policy.correction",
+    "make_caril_pre_post_processors": "caril_policy.processor_caril",
+}
+
+__all__ = [*_EXPORTS, "register"]
+
+
+def register() -> None:
+    """Register the policy, the scheduler and the driving env with LeRobot (and the env with gymnasium)."""
+    importlib.import_module("caril_policy.configuration_caril")
+    importlib.import_module("caril_policy.sim.lerobot_env")
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'caril_policy' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

@@ -1,11 +1,16 @@
 """Plain JSON values from the numpy, torch and Path values our metadata and results hold."""
 
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
+
+
+def _is_tensor(value: Any) -> bool:
+    torch = sys.modules.get("torch")  # a tensor exists only once torch is imported: no import here
+    return torch is not None and isinstance(value, torch.Tensor)
 
 
 def to_jsonable(value: Any) -> Any:
@@ -15,7 +20,7 @@ def to_jsonable(value: Any) -> Any:
         return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [to_jsonable(v) for v in value]
-    if isinstance(value, torch.Tensor | np.ndarray):
+    if isinstance(value, np.ndarray) or _is_tensor(value):
         return to_jsonable(value.tolist())
     if isinstance(value, np.bool_):
         return bool(value)

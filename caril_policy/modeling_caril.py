@@ -18,10 +18,16 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from caril_policy.backbones import build_encoder
+from caril_policy.caril_metadata import caril_metadata_path, read_caril_metadata
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.correction import CorrectionResult, correct_steering
-from caril_policy.data.metadata import caril_metadata_path, read_caril_metadata
-from caril_policy.steering import bin_edges, steering_to_bin, to_action_units, to_model_units
+from caril_policy.steering import (
+    bin_edges,
+    steering_scale_from_quantiles,
+    steering_to_bin,
+    to_action_units,
+    to_model_units,
+)
 
 # Set while a checkpoint is being loaded: its weights replace the backbone's, so none are fetched.
 _LOADING_CHECKPOINT = contextvars.ContextVar("caril_loading_checkpoint", default=False)
@@ -153,10 +159,18 @@ class CarilPolicy(PreTrainedPolicy):
 
 
 def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
-    """Take ``steering_scale`` / ``steering_range_rad`` from the dataset's ``meta/caril.json`` when unset."""
+    """Take ``steering_scale`` / ``steering_range_rad`` from the dataset when unset.
+
+    A CARIL dataset records both in ``meta/caril.json``. Any other LeRobotDataset gets the scale from
+    its action statistics (``q01`` / ``q99`` in ``meta/stats.json``: about 1% of the labels clip at
+    each end, see :func:`~caril_policy.steering.steering_scale_from_quantiles`) and no steering range.
+    The values end up in the config, hence in every checkpoint's ``config.json``.
+    """
     recorded = {}
     if dataset_meta is not None and caril_metadata_path(dataset_meta.root).is_file():
         recorded = read_caril_metadata(dataset_meta.root)
+    elif dataset_meta is not None and config.steering_scale is None:
+        recorded = {"steering_scale": _scale_from_action_stats(dataset_meta)}
     for key in ("steering_scale", "steering_range_rad"):
         value = recorded.get(key)
         if getattr(config, key) is None:
@@ -167,5 +181,24 @@ def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
         where = f"the dataset at {dataset_meta.root}" if dataset_meta is not None else "no dataset was given and it"
         raise ValueError(
             f"steering_scale is not set and {where} records none in meta/caril.json (written by caril-collect "
-            "and caril-prepare); pass --policy.steering_scale=<value> (paper: 4)"
+            "and caril-prepare) nor action quantiles in meta/stats.json; pass --policy.steering_scale=<value> "
+            "(paper: 4)"
         )
+
+
+def _scale_from_action_stats(dataset_meta) -> float | None:
+    """``steering_scale_from_quantiles`` of the dataset's action ``q01`` / ``q99``, logged; None without them."""
+    stats = (dataset_meta.stats or {}).get(ACTION) or {}
+    if "q01" not in stats or "q99" not in stats:
+        return None
+    low, high = (float(torch.as_tensor(stats[q]).reshape(-1)[0]) for q in ("q01", "q99"))
+    scale = steering_scale_from_quantiles(low, high)
+    logging.info(
+        "steering_scale=%g from the action statistics of %s (q01 %.4g, q99 %.4g; about 1%% of the labels clip "
+        "at each end): it has no meta/caril.json; pass --policy.steering_scale to choose another",
+        scale,
+        dataset_meta.root,
+        low,
+        high,
+    )
+    return scale

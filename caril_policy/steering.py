@@ -17,6 +17,8 @@ Mirroring an image horizontally negates the steering; away from inner edges the 
 too: ``bin(-y) == N - 1 - bin(y)``.
 """
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -87,3 +89,19 @@ def choose_steering_scale(action: Tensor, max_saturated: float = 0.02) -> float:
         if saturated_share(action, scale) <= max_saturated:
             return scale
     return 1.0
+
+
+def steering_scale_from_quantiles(low: float, high: float) -> float:
+    """The scale for labels known only by two quantiles (a LeRobot dataset's ``q01`` and ``q99`` stats).
+
+    The largest candidate scale that keeps both inside [-1, 1], so at most ~1% of the labels clip at
+    each end (at most 2% in all, like :func:`choose_steering_scale`'s default). Labels reaching beyond
+    +-1 (actions in other units) get ``1 / max(|low|, |high|)``.
+    """
+    extent = max(abs(low), abs(high))
+    if not (math.isfinite(extent) and extent > 0):
+        raise ValueError(f"cannot choose a steering scale from the quantiles {low} and {high}")
+    for scale in SCALE_CANDIDATES:
+        if scale * extent <= 1.0:
+            return scale
+    return 1.0 / extent

@@ -29,16 +29,21 @@ def write_steering_dataset(
     action_shape: tuple[int, ...] = (1,),
     caril_metadata: bool = True,
     extra_image_key: str | None = None,
+    use_videos: bool = False,
 ) -> LeRobotDataset:
     """A LeRobotDataset of stripe images labelled with the steering they encode."""
-    image_feature = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+    image_feature = {
+        "dtype": "video" if use_videos else "image",
+        "shape": (size, size, 3),
+        "names": ["height", "width", "channels"],
+    }
     features = {
         image_key: image_feature,
         "action": {"dtype": "float32", "shape": action_shape, "names": None},
     }
     if extra_image_key:
         features[extra_image_key] = image_feature
-    dataset = LeRobotDataset.create("local/synthetic", fps=10, features=features, root=root, use_videos=False)
+    dataset = LeRobotDataset.create("local/synthetic", fps=10, features=features, root=root, use_videos=use_videos)
     rng = np.random.default_rng(0)
     for _ in range(episodes):
         for steering in rng.uniform(-0.5, 0.5, frames):

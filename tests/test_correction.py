@@ -13,6 +13,7 @@ from caril_policy.steering import (
     mirror_bin,
     saturated_share,
     steering_labels,
+    steering_scale_from_quantiles,
     steering_to_bin,
     to_action_units,
     to_model_units,
@@ -70,6 +71,15 @@ def test_scale_choice_limits_saturation():
     assert choose_steering_scale(torch.tensor([1.0, -1.0]), max_saturated=0.0) == 1.0
     with pytest.raises(ValueError, match="empty"):
         choose_steering_scale(torch.tensor([]))
+
+
+def test_scale_from_quantiles_keeps_them_inside_the_range():
+    assert steering_scale_from_quantiles(-0.2, 0.24) == 4.0  # the paper's scale when it fits
+    assert steering_scale_from_quantiles(-0.49, 0.3) == 2.0
+    assert steering_scale_from_quantiles(-0.9, 0.95) == 1.0
+    assert steering_scale_from_quantiles(-20.0, 25.0) == pytest.approx(0.04)  # actions in other units
+    with pytest.raises(ValueError, match="quantiles"):
+        steering_scale_from_quantiles(0.0, 0.0)
 
 
 def test_case1_confident_and_aligned_keeps_regression():

@@ -1,109 +1,22 @@
-"""The LeRobot speed-ups change nothing but speed; metadata helpers; dataset checks."""
+"""Metadata helpers and dataset checks (the speed-ups are tested in test_lerobot_patches.py)."""
 
 from __future__ import annotations
 
 import json
 import shutil
 
-import datasets
-import datasets.features.features as features_module
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
-from lerobot.datasets import LeRobotDataset
-from lerobot.datasets.aggregate import aggregate_datasets
 
-from caril_policy.data.lerobot_io import (
-    cache_task_index,
-    dataset_problem,
-    hf_datasets_cache,
-    lerobot_speedups,
-    read_columns,
-)
+from caril_policy.data.lerobot_io import dataset_problem, read_columns
 from caril_policy.data.metadata import (
     build_task,
     class_histogram,
     parse_task,
-    raw_features,
     read_caril_metadata,
     write_caril_metadata,
 )
-from tests.test_data_support import frame_image
-
-
-def _record(root, speedups: bool):
-    """Three episodes of two tasks written by LeRobot, with or without the speed-ups."""
-    features = raw_features((16, 24), "front")
-
-    def write():
-        ds = LeRobotDataset.create("local/x", fps=10, features=features, root=root, use_videos=False)
-        if speedups:
-            cache_task_index(ds.meta)
-        for episode, town in enumerate(("town_a", "town_b", "town_a")):
-            for t in range(7):
-                frame = {
-                    key: np.full(ft["shape"], 0.1 * t + episode, dtype=np.float32)
-                    for key, ft in features.items()
-                    if ft["dtype"] == "float32"
-                }
-                frame["observation.images.front"] = frame_image(episode, t)
-                frame["task"] = build_task(town, "mixed")
-                ds.add_frame(frame)
-            ds.save_episode()
-        ds.finalize()
-
-    if speedups:
-        with lerobot_speedups():
-            write()
-    else:
-        write()
-
-
-def _tables(root):
-    data = pq.read_table(sorted((root / "data").glob("*/*.parquet")))
-    episodes = pq.read_table(sorted((root / "meta" / "episodes").glob("*/*.parquet")))
-    return data, episodes
-
-
-def test_speedups_write_the_same_dataset(tmp_path):
-    _record(tmp_path / "plain", speedups=False)
-    _record(tmp_path / "fast", speedups=True)
-    (plain_data, plain_eps), (fast_data, fast_eps) = _tables(tmp_path / "plain"), _tables(tmp_path / "fast")
-    assert plain_data.equals(fast_data)  # image bytes included
-    assert plain_eps.equals(fast_eps)
-    assert plain_data.column("task_index").to_pylist() == [0] * 7 + [1] * 7 + [0] * 7
-    for name in ("info.json", "stats.json"):
-        assert (tmp_path / "plain" / "meta" / name).read_text() == (tmp_path / "fast" / "meta" / name).read_text()
-    # LeRobot's functions are back after the block
-    import lerobot.datasets.io_utils as io_utils
-
-    assert io_utils.embed_images.__module__ == "lerobot.datasets.io_utils"
-    assert features_module.Features.__init__ is not None
-
-
-def test_speedups_aggregate_the_same_dataset(tmp_path):
-    _record(tmp_path / "a", speedups=True)
-    _record(tmp_path / "b", speedups=True)
-    roots = [tmp_path / "a", tmp_path / "b"]
-    aggregate_datasets(["x/a", "x/b"], "x/plain", roots=roots, aggr_root=tmp_path / "plain")
-    with lerobot_speedups(), hf_datasets_cache(tmp_path / "cache"):
-        aggregate_datasets(["x/a", "x/b"], "x/fast", roots=roots, aggr_root=tmp_path / "fast")
-    assert not (tmp_path / "cache").exists()
-    (plain_data, plain_eps), (fast_data, fast_eps) = _tables(tmp_path / "plain"), _tables(tmp_path / "fast")
-    assert plain_data.equals(fast_data) and plain_eps.equals(fast_eps)
-    assert len(LeRobotDataset("x/fast", root=tmp_path / "fast")) == 42
-
-
-def test_linear_features_init_builds_the_same_features(tmp_path):
-    _record(tmp_path / "ds", speedups=False)
-    schema = pq.read_schema(next((tmp_path / "ds" / "meta" / "episodes").glob("*/*.parquet")))
-    plain = datasets.Features.from_arrow_schema(schema)
-    with lerobot_speedups():
-        fast = datasets.Features.from_arrow_schema(schema)
-        nested = datasets.Features({"a": [datasets.Value("int32")], "img": datasets.Image()})
-    assert dict(plain) == dict(fast) and plain._column_requires_decoding == fast._column_requires_decoding
-    assert isinstance(nested["a"], datasets.List) and nested._column_requires_decoding == {"a": False, "img": True}
-    assert len(plain) > 50  # the many-column case the fix is for
+from tests.test_data_support import record_small_dataset
 
 
 def test_task_strings_round_trip():
@@ -135,8 +48,8 @@ def test_class_histogram_uses_the_steering_conventions():
 
 
 def test_dataset_problem_and_column_reads(tmp_path):
-    _record(tmp_path / "ds", speedups=True)
     root = tmp_path / "ds"
+    record_small_dataset(root, speedups=True)
     assert dataset_problem(root) is None
     columns = read_columns(root, ["action", "episode_index"])
     assert columns["episode_index"].tolist() == [0] * 7 + [1] * 7 + [2] * 7

@@ -9,6 +9,7 @@ import pyarrow.parquet as pq
 from lerobot.datasets import LeRobotDataset
 
 from caril_policy.data.metadata import build_task, label_summary, raw_features, raw_frame, write_caril_metadata
+from caril_policy.lerobot_patches import cache_task_index, lerobot_speedups
 
 SCALE = 2.0
 RANGE_RAD = 0.5
@@ -108,3 +109,31 @@ def decode_png(data: bytes) -> np.ndarray:
     from PIL import Image
 
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+def record_small_dataset(root: Path, speedups: bool) -> None:
+    """Three episodes of two tasks in the raw schema, written by LeRobot with or without the speed-ups."""
+    features = raw_features((16, 24), "front")
+
+    def write():
+        ds = LeRobotDataset.create("local/x", fps=10, features=features, root=root, use_videos=False)
+        if speedups:
+            cache_task_index(ds.meta)
+        for episode, town in enumerate(("town_a", "town_b", "town_a")):
+            for t in range(7):
+                frame = {
+                    key: np.full(ft["shape"], 0.1 * t + episode, dtype=np.float32)
+                    for key, ft in features.items()
+                    if ft["dtype"] == "float32"
+                }
+                frame["observation.images.front"] = frame_image(episode, t)
+                frame["task"] = build_task(town, "mixed")
+                ds.add_frame(frame)
+            ds.save_episode()
+        ds.finalize()
+
+    if speedups:
+        with lerobot_speedups():
+            write()
+    else:
+        write()

@@ -8,8 +8,11 @@ from pathlib import Path
 import pytest
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
+from lerobot.utils.import_utils import register_third_party_plugins
 
 from tests.synthetic import pilotnet_policy
+
+register_third_party_plugins()  # what LeRobot's commands do first: imports lerobot_policy_caril
 
 BIN = Path(sys.executable).parent
 IMAGE = "observation.images.front"

@@ -12,7 +12,7 @@ from lerobot.utils.constants import ACTION
 from safetensors.torch import save_file
 
 from caril_policy import CarilConfig, CarilPolicy, correct_steering
-from caril_policy.steering import steering_to_bin, to_model_units
+from caril_policy.steering import steering_scale_from_quantiles, steering_to_bin, to_model_units
 from tests.synthetic import STEERING_SCALE, write_steering_dataset
 
 IMAGE = "observation.images.front"
@@ -222,8 +222,13 @@ def test_make_policy_reads_the_steering_units_from_the_dataset(steering_dataset,
     policy = make_policy(cfg, ds_meta=steering_dataset.meta)
     assert policy.config.steering_scale == STEERING_SCALE
     assert policy.config.steering_range_rad == 0.6
-    bare = write_steering_dataset(tmp_path / "bare", episodes=1, frames=2, caril_metadata=False)
-    with pytest.raises(ValueError, match=r"records none in meta/caril.json.*--policy.steering_scale"):
+    bare = write_steering_dataset(tmp_path / "bare", episodes=2, frames=8, caril_metadata=False)
+    low, high = (float(bare.meta.stats["action"][q][0]) for q in ("q01", "q99"))
+    policy = make_policy(config(steering_scale=None, input_features={}), ds_meta=bare.meta)
+    assert policy.config.steering_scale == steering_scale_from_quantiles(low, high)
+    assert policy.config.steering_range_rad is None
+    del bare.meta.stats["action"]["q99"]
+    with pytest.raises(ValueError, match=r"nor action quantiles.*--policy.steering_scale"):
         make_policy(config(steering_scale=None, input_features={}), ds_meta=bare.meta)
 
 

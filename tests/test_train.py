@@ -1,6 +1,7 @@
 """The real `lerobot-train` entry point trains, checkpoints, reloads and resumes the CARIL policy."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,24 +14,27 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION
 
 from caril_policy import CarilPolicy
-from tests.synthetic import STEERING_SCALE
+from caril_policy.frame_cache import BUDGET_ENV
+from caril_policy.steering import steering_scale_from_quantiles
+from tests.synthetic import STEERING_SCALE, write_steering_dataset
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 CONFIGS = Path(__file__).parents[1] / "configs"
 
 
-def lerobot_train(*args: str) -> subprocess.CompletedProcess:
-    result = subprocess.run([LEROBOT_TRAIN, *args], capture_output=True, text=True, timeout=600)
+def lerobot_train(*args: str, env: dict[str, str] | None = None) -> str:
+    """Run the real lerobot-train; returns its log (stdout and stderr)."""
+    result = subprocess.run(
+        [LEROBOT_TRAIN, *args], capture_output=True, text=True, timeout=600, env={**os.environ, **(env or {})}
+    )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result
+    return result.stdout + result.stderr
 
 
-@pytest.fixture(scope="module")
-def trained(steering_dataset, tmp_path_factory) -> Path:
-    output = tmp_path_factory.mktemp("train") / "run"
-    lerobot_train(
+def train_synthetic(dataset_root: Path, output: Path, env: dict[str, str] | None = None) -> str:
+    return lerobot_train(
         "--dataset.repo_id=local/synthetic",
-        f"--dataset.root={steering_dataset.root}",
+        f"--dataset.root={dataset_root}",
         "--dataset.use_imagenet_stats=false",
         "--policy.type=caril",
         "--policy.backbone=pilotnet",
@@ -44,8 +48,19 @@ def trained(steering_dataset, tmp_path_factory) -> Path:
         "--batch_size=16",
         "--num_workers=0",
         f"--output_dir={output}",
+        env=env,
     )
-    return output
+
+
+@pytest.fixture(scope="module")
+def trained_with_log(steering_dataset, tmp_path_factory) -> tuple[Path, str]:
+    output = tmp_path_factory.mktemp("train") / "run"
+    return output, train_synthetic(steering_dataset.root, output)
+
+
+@pytest.fixture(scope="module")
+def trained(trained_with_log) -> Path:
+    return trained_with_log[0]
 
 
 def test_checkpoint_records_the_policy_the_scheduler_and_the_datasets_steering_units(trained):
@@ -91,3 +106,35 @@ def test_resume_continues_the_schedule(trained):
 def test_shipped_training_configs_parse(name):
     config = TrainPipelineConfig.from_pretrained(str(CONFIGS / name))
     assert config.policy.type == "caril"
+
+
+def test_the_frame_cache_trains_exactly_like_lerobots_reader(trained_with_log, steering_dataset, tmp_path):
+    output, log = trained_with_log
+    assert f"decoded {len(steering_dataset)} frames" in log
+    log_uncached = train_synthetic(steering_dataset.root, tmp_path / "uncached", env={BUDGET_ENV: "0"})
+    assert "frame cache off" in log_uncached
+    weights = "checkpoints/000006/pretrained_model/model.safetensors"
+    assert (output / weights).read_bytes() == (tmp_path / "uncached" / weights).read_bytes()
+
+
+def test_any_lerobot_dataset_trains_with_a_steering_scale_from_its_action_stats(tmp_path):
+    dataset = write_steering_dataset(tmp_path / "plain", image_key="observation.image", caril_metadata=False)
+    assert not (dataset.root / "meta" / "caril.json").exists()
+    log = lerobot_train(
+        "--policy.type=caril",
+        "--dataset.repo_id=local/plain",
+        f"--dataset.root={dataset.root}",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        "--steps=2",
+        "--batch_size=8",
+        f"--output_dir={tmp_path / 'run'}",
+    )
+    stats = json.loads((dataset.root / "meta" / "stats.json").read_text())["action"]
+    expected = steering_scale_from_quantiles(stats["q01"][0], stats["q99"][0])
+    assert expected == 2.0  # labels in +-0.5: the largest candidate scale that keeps q01 and q99 inside +-1
+    assert "steering_scale=2 from the action statistics" in log
+    config = json.loads((tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["steering_scale"] == expected and config["steering_range_rad"] is None
+    assert config["backbone"] == "resnet50" and config["image_key"] is None

@@ -17,7 +17,6 @@ from typing import Any
 import jinja2
 
 from caril_policy.data.metadata import COLUMN_DOCS, camera_keys, read_caril_metadata
-from caril_policy.steering import bin_edges
 
 TEMPLATE_NAME = "caril_dataset.md"
 TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "dataset_cards"
@@ -46,6 +45,8 @@ def _template(template_dir: Path | None = None) -> jinja2.Template:
 def card_context(root: Path, repo_id: str, license: str = DEFAULT_LICENSE) -> dict[str, Any]:
     """The numbers the card shows, read from the dataset at ``root``."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from caril_policy.steering import bin_edges
 
     root = Path(root)
     meta = LeRobotDatasetMetadata(repo_id, root=root)

@@ -24,30 +24,26 @@ Prepared datasets (``caril-prepare``) add provenance columns:
 ``source.episode_index`` (int64), ``source.frame_index`` (int64), ``source.flipped`` (bool).
 
 Steering is stored in ACTION units everywhere; the label scale is applied by the policy and only
-recorded here, in ``meta/caril.json`` (LeRobot's ``info.json`` drops unknown keys, while ``meta/``
-travels with the dataset to and from the Hub). The policy reads the top-level keys
-``steering_scale`` (float) and ``steering_range_rad`` (float) of that file.
+recorded, in ``meta/caril.json`` (read and written by :mod:`caril_policy.caril_metadata`, re-exported
+here with the rest of the data layer's schema).
 """
 
 from __future__ import annotations
 
-import json
-import math
-import os
 import re
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike
 
-from caril_policy.json_values import to_jsonable
-from caril_policy.steering import bin_edges, saturated_share, steering_labels
+from caril_policy.caril_metadata import (  # noqa: F401  (re-exported: the data layer's schema)
+    CARIL_META_FILE,
+    CARIL_META_FORMAT,
+    caril_metadata_path,
+    read_caril_metadata,
+    write_caril_metadata,
+)
 
-CARIL_META_FILE = "meta/caril.json"
-CARIL_META_FORMAT = "caril-dataset/1"
 DEFAULT_NUM_BINS = 11
 PAPER_SCALE = 4.0
 
@@ -170,55 +166,15 @@ def camera_keys(features: dict[str, dict]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------------------
-# meta/caril.json
-
-
-def caril_metadata_path(root: str | Path) -> Path:
-    return Path(root) / CARIL_META_FILE
-
-
-def read_caril_metadata(root: str | Path) -> dict[str, Any]:
-    """The ``meta/caril.json`` of the dataset at ``root``.
-
-    Raises ``FileNotFoundError`` when the dataset has none and ``ValueError`` when it lacks the keys
-    the policy needs (``steering_scale``, ``steering_range_rad``).
-    """
-    path = caril_metadata_path(root)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: not a CARIL dataset (record one with caril-collect)")
-    with open(path) as f:
-        meta = json.load(f)
-    for key in ("steering_scale", "steering_range_rad"):
-        if not isinstance(meta.get(key), int | float) or not math.isfinite(meta[key]) or meta[key] <= 0:
-            raise ValueError(f"{path}: '{key}' must be a positive number, got {meta.get(key)!r}")
-    return meta
-
-
-def write_caril_metadata(root: str | Path, meta: dict[str, Any]) -> Path:
-    """Write ``meta`` to ``<root>/meta/caril.json`` atomically (a reader never sees half a file)."""
-    for key in ("steering_scale", "steering_range_rad"):
-        if key not in meta:
-            raise ValueError(f"CARIL metadata needs '{key}'")
-    path = caril_metadata_path(root)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(to_jsonable(meta), indent=2) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".caril.", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-# ----------------------------------------------------------------------------------------------
 # label statistics
 
 
 def class_histogram(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NUM_BINS) -> list[int]:
     """Counts per steering class of action-unit labels (bins and scale from ``caril_policy.steering``)."""
+    import torch
+
+    from caril_policy.steering import bin_edges, steering_labels
+
     if len(action) == 0:
         return [0] * num_bins
     labels = steering_labels(torch.from_numpy(np.asarray(action, dtype=np.float32)), scale, bin_edges(num_bins))
@@ -227,6 +183,10 @@ def class_histogram(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NU
 
 def label_summary(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NUM_BINS) -> dict[str, Any]:
     """Histogram, saturated shares and quantiles of action-unit labels, for ``meta/caril.json``."""
+    import torch
+
+    from caril_policy.steering import bin_edges, saturated_share
+
     action = np.asarray(action, dtype=np.float32).reshape(-1)
     tensor = torch.from_numpy(action)
     summary: dict[str, Any] = {

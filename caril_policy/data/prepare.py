@@ -44,17 +44,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
 from caril_policy.data.frame_selection import balance, split_episodes
-from caril_policy.data.lerobot_io import (
-    dataset_problem,
-    hf_datasets_cache,
-    lerobot_speedups,
-    read_columns,
-    remove_dataset_dir,
-)
+from caril_policy.data.lerobot_io import dataset_problem, read_columns, remove_dataset_dir
 from caril_policy.data.metadata import (
     ACTION_KEY,
     DEFAULT_NUM_BINS,
@@ -67,7 +60,7 @@ from caril_policy.data.metadata import (
 from caril_policy.data.prepare_summary import build_summary, print_summary, split_caril
 from caril_policy.data.split_writer import SPLITS, flips, write_split
 from caril_policy.json_values import to_jsonable
-from caril_policy.steering import bin_edges, steering_labels
+from caril_policy.lerobot_patches import hf_datasets_cache, lerobot_speedups
 
 DEFAULT_TRAIN_TOWNS = ("town_a",)
 DEFAULT_SPLIT_TOWNS = ("town_b",)
@@ -246,6 +239,10 @@ def _is_prepare_output(path: Path) -> bool:
 
 def run(plan: dict[str, Any]) -> dict[str, Any]:
     """Balance, split, write both splits and ``summary.json`` in a staging directory, then move it to the output."""
+    import torch
+
+    from caril_policy.steering import bin_edges, steering_labels
+
     started = time.perf_counter()
     scale = float(plan["source_caril"]["steering_scale"])
     num_bins = plan["num_bins"]

@@ -11,9 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from caril_policy.data.dart import drive, make_env
-from caril_policy.data.lerobot_io import cache_task_index, lerobot_speedups, quiet_datasets
 from caril_policy.data.metadata import build_task, raw_frame
 from caril_policy.data.shards import Staging
+from caril_policy.lerobot_patches import cache_task_index, lerobot_speedups, quiet_datasets
 
 TEST_INTERRUPT_ENV = "CARIL_COLLECT_TEST_INTERRUPT"
 

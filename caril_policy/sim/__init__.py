@@ -1,37 +1,39 @@
 """The driving world: routes on highway-env roads, camera renderers, the expert and the gym env.
 
-Importing this package registers :data:`ENV_ID` (``caril/Driving-v0``) with gymnasium and the LeRobot
-env type ``caril_driving``.
+Importing :mod:`caril_policy.sim.driving_env` registers :data:`ENV_ID` (``caril/Driving-v0``) with
+gymnasium; importing :mod:`caril_policy.sim.lerobot_env` registers the LeRobot env type
+``caril_driving``. The names below load on first use, so importing one module of the world does not
+import the others (or LeRobot).
 """
 
-from gymnasium.envs.registration import register, registry
+import importlib
 
-from caril_policy.sim.camera import CAMERAS, BirdEyeCamera, FrontCamera, make_camera
-from caril_policy.sim.driving_env import ENV_ID, CarilDrivingEnv
-from caril_policy.sim.expert import MAX_STEERING_ANGLE, OrnsteinUhlenbeckNoise, expert_steering
-from caril_policy.sim.lerobot_env import CarilDrivingEnvConfig
-from caril_policy.sim.raster import PALETTES, road_raster
-from caril_policy.sim.roads import ROUTE_NAMES, TOWNS, Route, RoutePoint, build_route
+_EXPORTS = {
+    "CAMERAS": "camera",
+    "BirdEyeCamera": "camera",
+    "FrontCamera": "camera",
+    "make_camera": "camera",
+    "ENV_ID": "driving_env",
+    "CarilDrivingEnv": "driving_env",
+    "MAX_STEERING_ANGLE": "expert",
+    "OrnsteinUhlenbeckNoise": "expert",
+    "expert_steering": "expert",
+    "CarilDrivingEnvConfig": "lerobot_env",
+    "PALETTES": "raster",
+    "road_raster": "raster",
+    "ROUTE_NAMES": "roads",
+    "TOWNS": "roads",
+    "Route": "roads",
+    "RoutePoint": "roads",
+    "build_route": "roads",
+}
 
-if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="caril_policy.sim.driving_env:CarilDrivingEnv")
+__all__ = list(_EXPORTS)
 
-__all__ = [
-    "CAMERAS",
-    "ENV_ID",
-    "MAX_STEERING_ANGLE",
-    "PALETTES",
-    "ROUTE_NAMES",
-    "TOWNS",
-    "BirdEyeCamera",
-    "CarilDrivingEnv",
-    "CarilDrivingEnvConfig",
-    "FrontCamera",
-    "OrnsteinUhlenbeckNoise",
-    "Route",
-    "RoutePoint",
-    "build_route",
-    "expert_steering",
-    "make_camera",
-    "road_raster",
-]
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'caril_policy.sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"caril_policy.sim.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value

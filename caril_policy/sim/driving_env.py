@@ -260,3 +260,7 @@ class CarilDrivingEnv(gym.Env):
             "applied_action": applied_action,
             "disturbance": disturbance,
         }
+
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point=f"{__name__}:CarilDrivingEnv")

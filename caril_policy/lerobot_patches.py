@@ -1,0 +1,265 @@
+"""Every change CARIL makes to LeRobot's or ``datasets``' own code, each applied only where it is needed.
+
+Each patch replaces or wraps code of the pinned versions (lerobot 0.6.1, datasets 4.8) and relies on
+how that code works, so each names the functions it relies on in :data:`PINNED`, with a hash of their
+source. A patch whose sources differ from the pinned ones is skipped with a warning (LeRobot then runs
+as shipped, slower); ``tests/test_lerobot_patches.py`` fails on any difference, so an upgrade is
+re-checked before it ships.
+
+Recording and preparing datasets (measured on 64x64 image datasets, 2 CPU cores; see
+benchmarks/README.md):
+
+* :func:`lerobot_speedups`: LeRobot's ``embed_images`` maps ``embed_table_storage`` row by row (~2.3 ms
+  per frame); batched it gives the same table at a fraction of the cost. ``datasets.Features.__init__``
+  is quadratic in the number of columns, and LeRobot's episode metadata has ~130: a linear build makes
+  each metadata load ~5x faster. Both only inside the ``with`` block.
+* :func:`cache_task_index`: ``save_episode`` looks the task of every frame up in a pandas DataFrame
+  (~0.35 ms a frame); memoised on one metadata instance.
+* :func:`quiet_datasets` and :func:`hf_datasets_cache`: no ``datasets`` progress bars, and its Arrow
+  cache in a directory deleted afterwards (for throw-away shards), inside the block.
+
+Training: :func:`install_lerobot_train_frame_cache` (run when LeRobot imports the plugin) makes
+``lerobot-train`` serve a CARIL policy's training (and eval-split) datasets from decoded frames in
+memory (:mod:`caril_policy.frame_cache`); any other policy trains as LeRobot ships it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import importlib
+import inspect
+import logging
+import shutil
+import sys
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+EMBED_BATCH_SIZE = 256
+LEROBOT_TRAIN = "lerobot.scripts.lerobot_train"
+
+
+@dataclass(frozen=True)
+class PinnedSource:
+    """A function or class (``"module:qualname"``) a patch relies on, pinned by the hash of its source."""
+
+    target: str
+    sha256: str
+
+    def resolve(self):
+        module, _, qualname = self.target.partition(":")
+        obj = importlib.import_module(module)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+    def current_sha256(self) -> str | None:
+        try:
+            return hashlib.sha256(inspect.getsource(self.resolve()).encode()).hexdigest()[:16]
+        except (ImportError, AttributeError, OSError, TypeError):
+            return None
+
+
+PINNED: dict[str, tuple[PinnedSource, ...]] = {
+    "batched_embed_images": (PinnedSource("lerobot.datasets.io_utils:embed_images", "071d70e86405f0fb"),),
+    "linear_features_init": (PinnedSource("datasets.features.features:Features.__init__", "69afcbbb31ba0f11"),),
+    "cache_task_index": (
+        PinnedSource("lerobot.datasets.dataset_metadata:LeRobotDatasetMetadata.get_task_index", "f1c3b83d9dba9dc4"),
+        PinnedSource("lerobot.datasets.dataset_writer:DatasetWriter.save_episode", "eecfbc6205a3c7b0"),
+    ),
+    "quiet_datasets": (
+        PinnedSource("lerobot.utils.utils:SuppressProgressBars", "2cde26586070b3dd"),
+        PinnedSource("datasets.utils.logging:enable_progress_bar", "9cf4b4b9662abcf1"),
+    ),
+    "frame_cache": (
+        PinnedSource("lerobot.scripts.lerobot_train:train", "f2c2f33358951ced"),
+        PinnedSource("lerobot.datasets.dataset_reader:DatasetReader.get_item", "9a2e7319df2a8c3d"),
+        PinnedSource("lerobot.datasets.io_utils:hf_transform_to_torch", "9cd552f68db899c9"),
+    ),
+}
+
+
+@functools.cache
+def patch_applies(name: str) -> bool:
+    """True when every source patch ``name`` relies on is the pinned one; else warns (once) and False."""
+    changed = [pinned.target for pinned in PINNED[name] if pinned.current_sha256() != pinned.sha256]
+    if changed:
+        warnings.warn(
+            f"CARIL's {name!r} change to LeRobot is skipped: {', '.join(changed)} differ(s) from the pinned "
+            "versions it was written for (lerobot 0.6.1, datasets 4.8); LeRobot runs as installed",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return not changed
+
+
+# ----------------------------------------------------------------------------------------------
+# recording and preparing
+
+
+def _embed_images_batched(dataset):
+    """``lerobot.datasets.io_utils.embed_images`` with ``batched=True`` (same output table)."""
+    from datasets.table import embed_table_storage
+
+    fmt = dataset.format
+    dataset = dataset.with_format("arrow")
+    dataset = dataset.map(embed_table_storage, batched=True, batch_size=EMBED_BATCH_SIZE)
+    return dataset.with_format(**fmt)
+
+
+def _features_init_linear(*args, **kwargs):
+    """``datasets.Features.__init__`` with the decodable-columns table computed once, not per column.
+
+    The original assigns every column through ``__setitem__``, which ``keep_features_dicts_synced``
+    follows with a full ``require_decoding`` pass over ALL columns: quadratic in the number of
+    columns. Same resulting object, built in one pass.
+    """
+    import datasets.features.features as features_module
+
+    self, *args = args
+    dict.__init__(self, *args, **kwargs)
+
+    def _check_old_list(feature):  # backward compatibility with datasets<4: [feature] -> List(feature)
+        if isinstance(feature, list):
+            return features_module.List(features_module._visit(feature[0], _check_old_list))
+        return feature
+
+    for column_name, feature in list(dict.items(self)):
+        dict.__setitem__(self, column_name, features_module._visit(feature, _check_old_list))
+    self._column_requires_decoding = {
+        col: features_module.require_decoding(feature) for col, feature in dict.items(self)
+    }
+
+
+@contextlib.contextmanager
+def lerobot_speedups() -> Iterator[None]:
+    """Within the block, LeRobot embeds PNG bytes into parquet in batches instead of row by row and
+    ``datasets.Features`` are built in linear time; both give the same results (tested), faster."""
+    import datasets.features.features as features_module
+    import lerobot.datasets.dataset_writer as dataset_writer
+    import lerobot.datasets.io_utils as io_utils
+
+    originals = (dataset_writer.embed_images, io_utils.embed_images, features_module.Features.__init__)
+    if patch_applies("batched_embed_images"):
+        dataset_writer.embed_images = _embed_images_batched
+        io_utils.embed_images = _embed_images_batched
+    if patch_applies("linear_features_init"):
+        features_module.Features.__init__ = _features_init_linear
+    try:
+        yield
+    finally:
+        dataset_writer.embed_images, io_utils.embed_images, features_module.Features.__init__ = originals
+
+
+def cache_task_index(meta) -> None:
+    """Memoise ``meta.get_task_index`` on this metadata instance.
+
+    ``DatasetWriter.save_episode`` looks the task of every FRAME up in a pandas DataFrame
+    (``tasks.loc[task]``, ~0.35 ms a call: more than a 64x64 env step). A task's index never
+    changes once assigned, so known answers are cached; unknown tasks (``None``) are not.
+    """
+    if not patch_applies("cache_task_index"):
+        return
+    lookup = meta.get_task_index
+    known: dict[str, int] = {}
+
+    def get_task_index(task: str) -> int | None:
+        index = known.get(task)
+        if index is None:
+            index = lookup(task)
+            if index is not None:
+                known[task] = index
+        return index
+
+    meta.get_task_index = get_task_index
+
+
+@contextlib.contextmanager
+def quiet_datasets() -> Iterator[None]:
+    """Within the block, ``datasets`` shows no progress bars (LeRobot's own bars stay).
+
+    LeRobot's ``SuppressProgressBars`` (around every parquet load) re-enables them on exit, so its
+    ``enable_progress_bar`` is made a no-op for the duration of the block.
+    """
+    import datasets
+    import datasets.utils.logging as datasets_logging
+
+    bars = datasets.is_progress_bar_enabled()
+    enable = datasets_logging.enable_progress_bar
+    datasets.disable_progress_bars()
+    if patch_applies("quiet_datasets"):
+        datasets_logging.enable_progress_bar = lambda: None
+    try:
+        yield
+    finally:
+        datasets_logging.enable_progress_bar = enable
+        if bars:
+            datasets.enable_progress_bars()
+
+
+@contextlib.contextmanager
+def hf_datasets_cache(path: Path) -> Iterator[Path]:
+    """Within the block, ``datasets`` writes its Arrow cache under ``path`` (removed on exit).
+
+    ``datasets.Dataset.from_parquet`` (used by LeRobot to load data and episode metadata) copies every
+    parquet file it reads into an Arrow cache under ``~/.cache/huggingface/datasets``; for throw-away
+    shards that cache is pure waste.
+    """
+    import datasets.config
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    original = datasets.config.HF_DATASETS_CACHE
+    datasets.config.HF_DATASETS_CACHE = path
+    try:
+        with quiet_datasets():
+            yield path
+    finally:
+        datasets.config.HF_DATASETS_CACHE = original
+        shutil.rmtree(path, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# training
+
+
+def _lerobot_train_module():
+    """``lerobot.scripts.lerobot_train`` when this process runs it (as ``lerobot-train`` or ``-m``)."""
+    main = sys.modules.get("__main__")
+    if getattr(getattr(main, "__spec__", None), "name", None) == LEROBOT_TRAIN:
+        return main
+    return sys.modules.get(LEROBOT_TRAIN)
+
+
+def install_lerobot_train_frame_cache() -> bool:
+    """Inside ``lerobot-train``, wrap its ``make_train_eval_datasets`` so that a CARIL policy's datasets
+    get a decoded-frame cache (:func:`caril_policy.frame_cache.attach_frame_cache`). True if installed."""
+    module = _lerobot_train_module()
+    if module is None or not hasattr(module, "make_train_eval_datasets"):
+        return False
+    original = module.make_train_eval_datasets
+    if getattr(original, "_caril_frame_cache", False):
+        return True
+    if not patch_applies("frame_cache"):
+        return False
+
+    @functools.wraps(original)
+    def make_train_eval_datasets(cfg):
+        made = original(cfg)
+        from caril_policy.configuration_caril import CarilConfig
+
+        if isinstance(getattr(cfg, "policy", None), CarilConfig):
+            from caril_policy.frame_cache import attach_frame_cache
+
+            for dataset in made:
+                if dataset is not None:
+                    attach_frame_cache(dataset)
+        return made
+
+    make_train_eval_datasets._caril_frame_cache = True
+    module.make_train_eval_datasets = make_train_eval_datasets
+    logging.getLogger(__name__).debug("lerobot-train: CARIL frame cache installed")
+    return True
