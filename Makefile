@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory system-deps
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -e ".[dev]"
+	$(BIN)/python -m pip install -e ".[dev,viz]"
 	@touch $(STAMP)
 
 # FFmpeg's shared libraries let torchcodec decode video datasets (and silence its traceback on import).

@@ -1,10 +1,10 @@
 """Dataset cards for CARIL datasets, filled with each dataset's real numbers, through LeRobot's card.
 
-``dataset_cards/caril_dataset.md`` (jinja) is rendered with the numbers of ``meta/info.json`` and
-``meta/caril.json`` into the ``dataset_description`` of LeRobot's own ``card_template.md``
-(``lerobot.datasets.utils.create_lerobot_dataset_card``), which adds the YAML header (license,
-tags, ``task_categories: robotics``, the parquet config), the ``info.json`` structure, the paper and
-the citation. :func:`card_kwargs` gives the same keyword arguments to
+The template ``caril_dataset_card.md`` (jinja, shipped in the package beside this module) is rendered
+with the numbers of ``meta/info.json`` and ``meta/caril.json`` into the ``dataset_description`` of
+LeRobot's own ``card_template.md`` (``lerobot.datasets.utils.create_lerobot_dataset_card``), which adds
+the YAML header (license, tags, ``task_categories: robotics``, the parquet config), the ``info.json``
+structure, the paper and the citation. :func:`card_kwargs` gives the same keyword arguments to
 ``LeRobotDataset.push_to_hub(**card_kwargs)``, so the pushed card is LeRobot's card with our body.
 Everything here works offline.
 """
@@ -18,8 +18,8 @@ import jinja2
 
 from caril_policy.data.metadata import COLUMN_DOCS, camera_keys, read_caril_metadata
 
-TEMPLATE_NAME = "caril_dataset.md"
-TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "dataset_cards"
+TEMPLATE_NAME = "caril_dataset_card.md"
+TEMPLATE_DIR = Path(__file__).resolve().parent
 DEFAULT_LICENSE = "apache-2.0"
 PAPER = "CARIL: Confidence-Aware Regression in Imitation Learning for Autonomous Driving (Delavari, Khalil, Kwon)"
 CITATION_BIBTEX = """@misc{delavari_caril,
@@ -93,6 +93,7 @@ def card_context(root: Path, repo_id: str, license: str = DEFAULT_LICENSE) -> di
         "routes": caril.get("routes", []),
         "image_key": image_key,
         "image_size": image_size,
+        "storage": "MP4 video" if image_keys and features[image_key]["dtype"] == "video" else "PNG inside parquet",
         "fps": meta.fps,
         "steering_range_rad": float(caril["steering_range_rad"]),
         "steering_range_deg": float(caril.get("steering_range_deg", 0.0))

@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
         "push",
         help="upload a local dataset with a card filled with its numbers",
         description="Upload the dataset at --root to the Hub repo --repo-id (dataset repo), with a card "
-        "rendered from dataset_cards/caril_dataset.md and LeRobot's card template.",
+        "rendered from caril_policy/data/caril_dataset_card.md and LeRobot's card template.",
         formatter_class=HelpFormatter,
     )
     push.add_argument("--root", required=True, type=Path, help="local dataset root")
