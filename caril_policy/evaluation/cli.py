@@ -6,35 +6,28 @@ evaluates the first (early) and last (final) checkpoints of a lerobot-train run:
 prepared test split, then closed-loop trials per condition and route with and without correction.
 """
 
+from __future__ import annotations
+
 import argparse
 import json
 import shutil
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
-from lerobot.datasets import LeRobotDataset
-
+from caril_policy.caril_metadata import caril_metadata_path, read_caril_metadata
 from caril_policy.cli_support import UsageError, parse_and_validate
-from caril_policy.configuration_caril import CarilConfig
-from caril_policy.data.metadata import caril_metadata_path, read_caril_metadata
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
-from caril_policy.evaluation.experiment import (
-    MODES,
-    Protocol,
-    condition_results,
-    load_checkpoint,
-    run_checkpoint,
-)
-from caril_policy.evaluation.offline_metrics import offline_metrics, predict_dataset
-from caril_policy.evaluation.plots import plot_confidence, plot_confusion_matrix, plot_trajectories, write_camera_gif
-from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.driving_env import DEFAULT_INITIAL_OFFSET
 from caril_policy.sim.roads import TOWNS, check_town_and_route
 
+if TYPE_CHECKING:
+    from caril_policy.configuration_caril import CarilConfig
+
+# torch, LeRobot and the experiment load inside the functions that use them: --help answers at once.
 TEST_ROUTES = ("straight", "one_turn", "two_turn")
 IMAGE_PREFIX = "observation.images."
 # Env settings taken from the training data's collection record when it has them.
@@ -125,6 +118,9 @@ def test_world(config: CarilConfig, town: str, initial_offset: float, data_root:
 
 def validate(args) -> dict:
     """Everything the run needs, checked before any work starts."""
+    from caril_policy.configuration_caril import CarilConfig
+    from caril_policy.evaluation.experiment import Protocol
+
     if args.trials <= 0:
         raise UsageError(f"--trials must be positive, got {args.trials}")
     if args.n_points < 10:
@@ -165,6 +161,13 @@ def validate(args) -> dict:
 
 def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
+    import pandas as pd
+    from lerobot.datasets import LeRobotDataset
+
+    from caril_policy.evaluation.experiment import MODES, Protocol, condition_results, load_checkpoint, run_checkpoint
+    from caril_policy.evaluation.offline_metrics import offline_metrics, predict_dataset
+    from caril_policy.evaluation.report import write_report
+
     output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
@@ -220,6 +223,14 @@ def run(args, plan: dict) -> dict:
 
 def write_figures(trials: dict, final: dict, name: str, tau: float, directory: Path) -> dict[str, Path]:
     """Trajectories and confidence plots per condition, the confusion matrix and a camera GIF."""
+    from caril_policy.evaluation.experiment import MODES
+    from caril_policy.evaluation.plots import (
+        plot_confidence,
+        plot_confusion_matrix,
+        plot_trajectories,
+        write_camera_gif,
+    )
+
     figures = {
         "confusion_matrix": plot_confusion_matrix(
             final["classification"]["confusion_matrix"], directory / "confusion_matrix.png"

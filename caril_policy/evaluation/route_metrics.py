@@ -8,7 +8,6 @@ and similaritymeasures' quadratic algorithms stay fast. The reference is passed 
 """
 
 import numpy as np
-import similaritymeasures
 
 SHAPE_METRICS = ("frechet", "dtw", "area", "curve_length")
 DEFAULT_POINTS = 200
@@ -48,6 +47,8 @@ def trim_at_goal(trajectory: np.ndarray, progress: np.ndarray, route_length: flo
 def route_similarity(trajectory: np.ndarray, reference: np.ndarray, n_points: int = DEFAULT_POINTS) -> dict[str, float]:
     """Frechet, DTW, area between curves and curve-length measure of a (goal-trimmed) trajectory against
     its reference."""
+    import similaritymeasures  # ~1 s to import: only where it is used, so caril-eval --help stays fast
+
     driven = resample_by_arc_length(trajectory, n_points)
     ideal = resample_by_arc_length(reference, n_points)
     distance, _ = similaritymeasures.dtw(ideal, driven)
