@@ -20,6 +20,7 @@ from tests.synthetic import STEERING_SCALE, write_steering_dataset
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 CONFIGS = Path(__file__).parents[1] / "configs"
+IMAGE = "observation.images.front"
 
 
 def lerobot_train(*args: str, env: dict[str, str] | None = None) -> str:
@@ -138,3 +139,30 @@ def test_any_lerobot_dataset_trains_with_a_steering_scale_from_its_action_stats(
     config = json.loads((tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert config["steering_scale"] == expected and config["steering_range_rad"] is None
     assert config["backbone"] == "resnet50" and config["image_key"] is None
+
+
+def test_two_cpu_processes_train_one_policy_with_torchrun(steering_dataset, tmp_path):
+    """torchrun starts two ranks; LeRobot's trainer (accelerate) runs them as one data-parallel job."""
+    output = tmp_path / "ddp"
+    command = [
+        str(Path(sys.executable).parent / "torchrun"), "--standalone", "--nproc_per_node=2", LEROBOT_TRAIN,
+        "--dataset.repo_id=local/synthetic", f"--dataset.root={steering_dataset.root}",
+        "--dataset.use_imagenet_stats=false", "--policy.type=caril", "--policy.backbone=pilotnet",
+        "--policy.pretrained_backbone_weights=null", "--policy.device=cpu", "--policy.push_to_hub=false",
+        "--steps=4", "--save_freq=4", "--log_freq=4", "--batch_size=8", "--num_workers=0", f"--output_dir={output}",
+    ]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-4000:]
+    assert "Effective batch size: 8 x 2 = 16" in log
+    assert "step:4 smpl:64 " in log  # 4 steps x 8 frames x 2 ranks
+    assert "CARIL frame cache for local/synthetic: decoded" in log  # (only the main rank logs at INFO)
+    assert sorted(p.name for p in (output / "checkpoints").iterdir()) == ["000004", "last"]
+    checkpoint = output / "checkpoints" / "000004"
+    state = json.loads((checkpoint / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 4 and state.get("num_processes") == 2
+    policy = CarilPolicy.from_pretrained(checkpoint / "pretrained_model")
+    frames = [steering_dataset[i] for i in range(4)]
+    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint / "pretrained_model"))
+    batch = preprocessor({IMAGE: torch.stack([f[IMAGE] for f in frames])})
+    assert policy.select_action(batch).shape == (4, 1)
