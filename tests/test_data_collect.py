@@ -256,3 +256,20 @@ def test_prepare_and_card_on_a_collection(collected, tmp_path):
     card = str(render_dataset_card(collected, "user/caril-tiny"))
     assert f"| Frames | {caril['frames']} |" in card
     assert "| frames | " + " | ".join(str(c) for c in caril["class_histogram"]) + " |" in card
+
+
+def test_video_storage_records_the_same_episodes_as_mp4_and_prepares(collected, tmp_path):
+    out = tmp_path / "video"
+    assert run(out, "--storage", "video", workers=1) == 0
+    video, png = LeRobotDataset("local/tiny", root=out), LeRobotDataset("local/tiny", root=collected)
+    assert video.meta.features[IMAGE]["dtype"] == "video" and any((out / "videos").rglob("*.mp4"))
+    assert table(out) == {k: v for k, v in table(collected).items() if k != IMAGE}  # same labels, no PNG column
+    for i in (0, len(png) - 1):  # lossy, close to the PNG frame
+        assert (video[i][IMAGE] - png[i][IMAGE]).abs().mean() < 0.05
+    assert "MP4 video" in str(render_dataset_card(out, "user/caril-tiny-video"))
+    prepared = tmp_path / "prepared"
+    assert prepare.main(["--input", str(out), "--output", str(prepared), "--test-fraction", "0.5"]) == 0
+    train = LeRobotDataset("x", root=prepared / "train")
+    assert train.meta.features[IMAGE]["dtype"] == "video"
+    flipped = [i for i in range(len(train)) if train[i]["source.flipped"]]
+    assert flipped and len(train) == 2 * len(flipped)

@@ -37,7 +37,7 @@ from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_valida
 from caril_policy.data.aggregation import aggregate
 from caril_policy.data.collection_plan import new_plan, plan_differences, plan_for_run
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
-from caril_policy.data.metadata import DEFAULT_NUM_BINS, read_caril_metadata
+from caril_policy.data.metadata import DEFAULT_NUM_BINS, STORAGES, read_caril_metadata
 from caril_policy.data.recording import record_pending
 from caril_policy.data.shards import Staging, staging_dir_for
 from caril_policy.data.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Record DART-style expert demonstrations in the CARIL driving env (expert + OU noise "
             "executed, expert action at the visited state as label) into a LeRobotDataset v3 with "
-            "PNG images in parquet and a meta/caril.json holding the steering range and label scale."
+            "the camera as PNG in parquet (or MP4 video) and a meta/caril.json holding the steering range and "
+            "label scale."
         ),
         formatter_class=HelpFormatter,
     )
@@ -73,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the env's)")
     what.add_argument("--image-size", default="64", help="camera image size: N (square) or HxW")
     what.add_argument("--camera", default="front", help="camera: front or bev")
+    what.add_argument(
+        "--storage", default="png", choices=list(STORAGES), help="camera frames as PNG in parquet or MP4 video"
+    )
     what.add_argument("--palette", default="default", help="colour palette of the world")
     what.add_argument("--speed", type=float, default=DEFAULT_SPEED, help="vehicle speed [m/s]")
     what.add_argument(
@@ -218,6 +222,7 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
         "max_steps": args.max_steps,
         "image_size": list(image_size),
         "camera": args.camera,
+        "storage": args.storage,
         "palette": args.palette,
         "speed": args.speed,
         "fps": args.fps,

@@ -50,7 +50,7 @@ def new_plan(config: dict[str, Any], staging: Staging, argv: list[str], log=prin
         "steering_range_choice": range_choice,
         "features": {
             k: {**v, "shape": list(v["shape"])}
-            for k, v in raw_features(tuple(config["image_size"]), config["camera"]).items()
+            for k, v in raw_features(tuple(config["image_size"]), config["camera"], config["storage"]).items()
         },
         "episodes": plan_episodes(config),
     }

@@ -1,6 +1,7 @@
 """Dataset conventions shared by ``caril-collect``, ``caril-prepare``, the cards and the policy.
 
-Schema of a raw CARIL dataset (LeRobotDataset v3, images stored as PNG inside parquet, no video):
+Schema of a raw CARIL dataset (LeRobotDataset v3; the camera stored as PNG inside parquet, or as MP4
+video with ``caril-collect --storage video``):
 
 ================================  =======  =======  ===============================================
 column                            dtype    shape    meaning
@@ -58,6 +59,9 @@ SOURCE_EPISODE_KEY = "source.episode_index"
 SOURCE_FRAME_KEY = "source.frame_index"
 SOURCE_FLIPPED_KEY = "source.flipped"
 
+# How the camera is stored -> LeRobot's feature dtype: PNG inside parquet, or MP4 (LeRobot's encoder).
+STORAGES = {"png": "image", "video": "video"}
+
 QUANTILES = (0.01, 0.05, 0.10, 0.25, 0.50, 0.75, 0.90, 0.95, 0.99)
 
 # What each non-image column means; written into meta/caril.json and the dataset card.
@@ -106,12 +110,14 @@ def parse_task(task: str) -> tuple[str, str]:
     return match["town"], match["route"]
 
 
-def raw_features(image_size: tuple[int, int], camera: str) -> dict[str, dict]:
-    """LeRobot feature spec of a raw CARIL dataset."""
+def raw_features(image_size: tuple[int, int], camera: str, storage: str = "png") -> dict[str, dict]:
+    """LeRobot feature spec of a raw CARIL dataset; ``storage`` (:data:`STORAGES`) is the camera's."""
+    if storage not in STORAGES:
+        raise ValueError(f"unknown storage {storage!r}; choose one of {list(STORAGES)}")
     height, width = image_size
     return {
         image_key(camera): {
-            "dtype": "image",
+            "dtype": STORAGES[storage],
             "shape": (height, width, 3),
             "names": ["height", "width", "channels"],
         },
@@ -163,6 +169,11 @@ def provenance_features() -> dict[str, dict]:
 
 def camera_keys(features: dict[str, dict]) -> list[str]:
     return [key for key, ft in features.items() if ft["dtype"] in ("image", "video")]
+
+
+def uses_video(features: dict[str, dict]) -> bool:
+    """Whether a feature spec stores a camera as video (``LeRobotDataset.create(use_videos=...)``)."""
+    return any(ft["dtype"] == "video" for ft in features.values())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from caril_policy.data.dart import drive, make_env
-from caril_policy.data.metadata import build_task, raw_frame
+from caril_policy.data.metadata import build_task, raw_frame, uses_video
 from caril_policy.data.shards import Staging
 from caril_policy.lerobot_patches import cache_task_index, lerobot_speedups, quiet_datasets
 
@@ -67,7 +67,7 @@ def record_episode(
         fps=config["fps"],
         features=plan["features"],
         root=tmp_root,
-        use_videos=False,
+        use_videos=uses_video(plan["features"]),
         image_writer_threads=config["image_writer_threads"],
     )
     cache_task_index(dataset.meta)

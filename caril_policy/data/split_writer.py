@@ -14,6 +14,7 @@ from caril_policy.data.metadata import (
     SOURCE_FLIPPED_KEY,
     SOURCE_FRAME_KEY,
     provenance_features,
+    uses_video,
 )
 
 SPLITS = ("train", "test")
@@ -66,13 +67,14 @@ def write_split(
         features=features,
         root=root,
         robot_type=source_meta.robot_type,
-        use_videos=False,
+        use_videos=uses_video(features),  # the source's storage
         image_writer_threads=plan["image_writer_threads"],
     )
-    source = LeRobotDataset(plan["repo_id"], root=plan["input"])
+    source = LeRobotDataset(plan["repo_id"], root=plan["input"], return_uint8=True)
     rows = source.hf_dataset.with_format(None)
     row_of_index = {int(v): i for i, v in enumerate(rows.data.column("index").to_numpy())}
     cameras = set(plan["camera_keys"])
+    videos = {key for key in cameras if value_features[key]["dtype"] == "video"}  # decoded by LeRobot
     value_keys = [key for key in value_features if key not in cameras]
 
     written_episodes: list[dict[str, Any]] = []
@@ -84,13 +86,17 @@ def write_split(
         if len(selected) == 0:
             written_episodes.append({"source_episode": source_episode, "frames": 0, "flipped": False})
             continue
-        batch = rows[[row_of_index[int(columns["index"][i])] for i in selected]]
+        source_rows = [row_of_index[int(columns["index"][i])] for i in selected]
+        batch = rows[source_rows]
         task = plan["episode_tasks"][source_episode]
         for mirrored in (False, True) if flip else (False,):
             for j, i in enumerate(selected):
                 frame: dict[str, Any] = {"task": task}
                 for key in cameras:
-                    image = np.asarray(batch[key][j].convert("RGB"))
+                    if key in videos:
+                        image = source[source_rows[j]][key].permute(1, 2, 0).numpy()
+                    else:
+                        image = np.asarray(batch[key][j].convert("RGB"))
                     frame[key] = np.ascontiguousarray(image[:, ::-1]) if mirrored else image
                 for key in value_keys:
                     value = _feature_value(features[key], batch[key][j])
