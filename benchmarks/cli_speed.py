@@ -1,8 +1,8 @@
 """Start time of the ``caril-*`` commands: ``<command> --help``, against the limit of 2 s.
 
 For each console script of the package: the median wall time of ``--help`` over ``--repeats`` runs,
-next to a bare ``python -c pass`` (the interpreter's own start) and the three slowest top-level imports
-on its path (``python -X importtime``)::
+next to a bare ``python -c pass`` (the interpreter's own start) and the three slowest packages its
+``--help`` imports (``python -X importtime``, cumulative seconds)::
 
     .venv/bin/python benchmarks/cli_speed.py --repeats 5
 """
@@ -23,7 +23,7 @@ from record_speed import machine
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 LIMIT_S = 2.0
-IMPORT_LINE = re.compile(r"import time:\s+\d+ \|\s+(\d+) \| (\S.*)$")
+IMPORT_LINE = re.compile(r"import time:\s+\d+ \|\s+(\d+) \| +(\S+)$")
 
 
 def median_seconds(command: list[str], repeats: int) -> float:
@@ -36,16 +36,18 @@ def median_seconds(command: list[str], repeats: int) -> float:
 
 
 def slowest_imports(entry_point: str, count: int = 3) -> str:
-    """The ``count`` slowest top-level imports of ``module:function`` with ``--help``, in seconds."""
+    """The ``count`` slowest packages (not this project's) that ``module:function --help`` imports."""
     module, _, function = entry_point.partition(":")
     code = f"from {module} import {function}\ntry:\n    {function}(['--help'])\nexcept SystemExit:\n    pass"
     result = subprocess.run([sys.executable, "-X", "importtime", "-c", code], capture_output=True, text=True)
-    top = []
+    packages: dict[str, float] = {}
     for line in result.stderr.splitlines():
         match = IMPORT_LINE.match(line)
-        if match:  # the pattern only matches top-level imports (nested names are indented)
-            top.append((int(match[1]) / 1e6, match[2]))
-    return ", ".join(f"{name} {seconds:.2f}" for seconds, name in sorted(top, reverse=True)[:count])
+        if match and "." not in match[2] and match[2] not in sys.stdlib_module_names:
+            packages[match[2]] = max(packages.get(match[2], 0.0), int(match[1]) / 1e6)
+    packages.pop("caril_policy", None)
+    top = sorted(packages.items(), key=lambda item: -item[1])[:count]
+    return ", ".join(f"{name} {seconds:.2f}" for name, seconds in top)
 
 
 def main() -> None:

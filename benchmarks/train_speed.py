@@ -11,9 +11,12 @@ is recorded once with caril-collect (kept under ``outputs/bench/train_speed``), 
 Times are LeRobot's own per-step averages from its log, the first log window skipped: ``updt_s``
 (forward, backward, optimizer step: the limit, the update alone with its inputs in memory) and
 ``data_s`` (fetching the batch plus the preprocessor). Ratio = updt_s / (updt_s + data_s) of the same
-run, i.e. the training rate against the update-only rate; target >= 0.85 for the quickstart::
+run, i.e. the training rate against the update-only rate; target >= 0.85 for the quickstart.
+``--threads`` sets torch's intra-op threads (``OMP_NUM_THREADS``; default: torch's own, one per core).
+On a machine shared with other jobs two threads wait on each other at every op (10x slower updates
+measured here), one thread does not::
 
-    .venv/bin/python benchmarks/train_speed.py --repeats 2
+    .venv/bin/python benchmarks/train_speed.py --repeats 2 [--threads 1]
 """
 
 from __future__ import annotations
@@ -34,8 +37,8 @@ BIN = Path(sys.executable).parent
 DATA = ROOT / "outputs" / "bench" / "train_speed"
 TARGET = 0.85
 SETUPS = {
-    "quickstart": {"image": 64, "steps": 300, "log_freq": 50, "args": []},
-    "resnet18": {"image": 160, "steps": 40, "log_freq": 10, "args": ["--policy.backbone=resnet18", "--batch_size=32"]},
+    "quickstart": {"image": 64, "steps": 180, "log_freq": 30, "args": []},
+    "resnet18": {"image": 160, "steps": 30, "log_freq": 6, "args": ["--policy.backbone=resnet18", "--batch_size=32"]},
 }
 MODES = {
     "shipped": ({"CARIL_FRAME_CACHE_GB": "0"}, 0),
@@ -77,8 +80,10 @@ def main() -> None:
     parser.add_argument("--setups", default=",".join(SETUPS), help=f"comma-separated, from {list(SETUPS)}")
     parser.add_argument("--episodes", type=int, default=2, help="recorded episodes per (town, route)")
     parser.add_argument("--repeats", type=int, default=2, help="runs of each mode, interleaved")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (OMP_NUM_THREADS)")
     args = parser.parse_args()
-    print(machine())
+    threads = {} if args.threads is None else {"OMP_NUM_THREADS": str(args.threads)}
+    print(f"{machine()}, torch threads: {args.threads or 'default'}", flush=True)
     print("| setup | mode | updt_s | data_s | steps/s | ratio (target >= 0.85) |\n|---|---|---|---|---|---|")
     for name in args.setups.split(","):
         setup = SETUPS[name]
@@ -86,14 +91,19 @@ def main() -> None:
         runs: dict[str, list[tuple[float, float]]] = {mode: [] for mode in MODES}
         for _ in range(args.repeats):
             for mode, (env, workers) in MODES.items():
-                runs[mode].append(train(root, setup, env, workers))
+                runs[mode].append(train(root, setup, {**env, **threads}, workers))
+                update, data = runs[mode][-1]
+                print(f"  {name}, {mode}: updt_s {update:.4f} data_s {data:.4f}", file=sys.stderr, flush=True)
         for mode, timings in runs.items():
             update = statistics.mean(u for u, _ in timings)
             data = statistics.mean(d for _, d in timings)
             ratio = update / (update + data)
             flag = "" if name != "quickstart" or ratio >= TARGET else " (missed)"
             label = f"{name} ({setup['image']}x{setup['image']})"
-            print(f"| {label} | {mode} | {update:.4f} | {data:.4f} | {1 / (update + data):.1f} | {ratio:.2f}{flag} |")
+            print(
+                f"| {label} | {mode} | {update:.4f} | {data:.4f} | {1 / (update + data):.1f} | {ratio:.2f}{flag} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

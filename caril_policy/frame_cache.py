@@ -72,9 +72,9 @@ class FrameCache:
 
 def unsupported_reason(dataset) -> str | None:
     """Why :class:`FrameCache` cannot serve ``dataset`` (``None`` when it can)."""
-    reader, meta = dataset.reader, dataset.meta
+    reader, meta = getattr(dataset, "reader", None), dataset.meta
     if reader is None or reader.hf_dataset is None:
-        return "its rows are not loaded"
+        return "it is streamed or its rows are not loaded"
     if reader.delta_indices is not None:
         return "it reads several frames per item (delta_timestamps)"
     if meta.video_keys:
@@ -109,10 +109,10 @@ def _column_tensor(column, feature) -> torch.Tensor:
         values = array.to_numpy(zero_copy_only=False)
         dtype = feature.dtype
     if dtype == "bool":
-        return torch.from_numpy(values.astype(bool))
+        return torch.tensor(values, dtype=torch.bool)
     if dtype.startswith("float"):
-        return torch.from_numpy(values).to(torch.get_default_dtype())
-    return torch.from_numpy(values.astype(np.int64))
+        return torch.tensor(values, dtype=torch.get_default_dtype())
+    return torch.tensor(values, dtype=torch.int64)
 
 
 def _decode_images(column, feature, threads: int) -> torch.Tensor:
