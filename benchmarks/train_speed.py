@@ -46,6 +46,7 @@ MODES = {
     "frame cache": ({}, 0),
 }
 TIMINGS = re.compile(r"updt_s:([\d.]+) data_s:([\d.]+)")
+CACHE_BUILD = re.compile(r"into memory in ([\d.]+) s")
 
 
 def dataset(image: int, episodes: int) -> Path:
@@ -60,8 +61,9 @@ def dataset(image: int, episodes: int) -> Path:
     return root
 
 
-def train(root: Path, setup: dict, env: dict[str, str], workers: int) -> tuple[float, float]:
-    """LeRobot's mean ``updt_s`` and ``data_s`` over the log windows after the first."""
+def train(root: Path, setup: dict, env: dict[str, str], workers: int) -> tuple[float, float, float | None]:
+    """LeRobot's mean ``updt_s`` and ``data_s`` over the log windows after the first, and the seconds the
+    frame cache took to build (``None`` without it)."""
     with tempfile.TemporaryDirectory(prefix="caril-train-speed-") as out:
         command = [
             str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
@@ -71,8 +73,14 @@ def train(root: Path, setup: dict, env: dict[str, str], workers: int) -> tuple[f
         result = subprocess.run(command, capture_output=True, text=True, env={**os.environ, **env}, check=False)
     if result.returncode != 0:
         raise RuntimeError(result.stdout[-2000:] + result.stderr[-2000:])
-    windows = [(float(u), float(d)) for u, d in TIMINGS.findall(result.stdout + result.stderr)][1:]
-    return statistics.mean(u for u, _ in windows), statistics.mean(d for _, d in windows)
+    log = result.stdout + result.stderr
+    windows = [(float(u), float(d)) for u, d in TIMINGS.findall(log)][1:]
+    build = CACHE_BUILD.search(log)
+    return (
+        statistics.mean(u for u, _ in windows),
+        statistics.mean(d for _, d in windows),
+        float(build[1]) if build else None,
+    )
 
 
 def main() -> None:
@@ -88,15 +96,15 @@ def main() -> None:
     for name in args.setups.split(","):
         setup = SETUPS[name]
         root = dataset(setup["image"], args.episodes)
-        runs: dict[str, list[tuple[float, float]]] = {mode: [] for mode in MODES}
+        runs: dict[str, list[tuple[float, float, float | None]]] = {mode: [] for mode in MODES}
         for _ in range(args.repeats):
             for mode, (env, workers) in MODES.items():
                 runs[mode].append(train(root, setup, {**env, **threads}, workers))
-                update, data = runs[mode][-1]
+                update, data, _ = runs[mode][-1]
                 print(f"  {name}, {mode}: updt_s {update:.4f} data_s {data:.4f}", file=sys.stderr, flush=True)
         for mode, timings in runs.items():
-            update = statistics.mean(u for u, _ in timings)
-            data = statistics.mean(d for _, d in timings)
+            update = statistics.mean(u for u, _, _ in timings)
+            data = statistics.mean(d for _, d, _ in timings)
             ratio = update / (update + data)
             flag = "" if name != "quickstart" or ratio >= TARGET else " (missed)"
             label = f"{name} ({setup['image']}x{setup['image']})"

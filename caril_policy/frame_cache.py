@@ -1,15 +1,16 @@
-"""Decoded frames in memory: a LeRobotDataset's rows served from tensors instead of parquet + PNG.
+"""Decoded frames in memory: a LeRobotDataset's items served from tensors instead of parquet, PNG, MP4.
 
-Reading one frame of a LeRobotDataset costs ~0.4 ms on a laptop core, most of it in ``datasets``' row
-formatting and the PNG decode; at 64x64 that is more than the training update of a small CNN spends on
-the same frame. :class:`FrameCache` decodes every row ONCE (images with ``datasets``' own decoder, in
-threads) into one tensor per column, and :meth:`FrameCache.get_item` returns what LeRobot's
-``DatasetReader.get_item`` returns for that row: the same keys, dtypes and values (checked on build),
-then LeRobot's image transforms and the task string, as LeRobot applies them.
+Reading one frame of a LeRobotDataset costs ~0.3 ms on a laptop core (64x64 PNG; more from video),
+most of it in the image decode and ``datasets``' row formatting: more than the training update of a
+small CNN spends on the same frame. :class:`FrameCache` decodes every row ONCE (PNG with ``datasets``'
+own decoder, in threads; video with LeRobot's ``decode_video_frames``, an episode at a time) into one
+tensor per column, and :meth:`FrameCache.get_item` returns what LeRobot's ``DatasetReader.get_item``
+returns for that row: the same keys, dtypes and values (checked on build), with LeRobot's image
+transforms applied as LeRobot applies them.
 
-Covered: datasets with image (not video or depth) cameras, numeric / bool columns and no
-``delta_timestamps`` (single-frame policies such as CARIL). :func:`attach_frame_cache` leaves any
-other dataset, or one whose frames do not fit the memory budget, to LeRobot's own reader.
+Covered: image or video (not depth) cameras, numeric / bool columns and no ``delta_timestamps``
+(single-frame policies such as CARIL). :func:`attach_frame_cache` leaves any other dataset, or one
+whose frames do not fit the memory budget, to LeRobot's own reader.
 """
 
 from __future__ import annotations
@@ -40,31 +41,38 @@ def memory_budget_bytes() -> int:
 
 
 class FrameCache:
-    """Every row of a LeRobotDataset's reader as tensors: ``column -> (N, ...)``, images uint8 (N, C, H, W)."""
+    """Every row of a LeRobotDataset's reader as tensors: ``column -> (N, ...)``, cameras uint8 (N, C, H, W)."""
 
-    def __init__(self, reader, columns: dict[str, torch.Tensor], images: dict[str, torch.Tensor], tasks: list[str]):
+    def __init__(
+        self,
+        reader,
+        columns: dict[str, torch.Tensor],
+        images: dict[str, torch.Tensor],
+        videos: dict[str, torch.Tensor],
+        tasks: list[str],
+    ):
         self._reader = reader
         self._columns = columns
         self._images = images
+        self._videos = videos
         self._tasks = tasks
         self._float = torch.get_default_dtype()
 
     @property
     def nbytes(self) -> int:
-        return sum(t.nbytes for t in (*self._columns.values(), *self._images.values()))
-
-    def row(self, idx: int) -> dict[str, torch.Tensor]:
-        """``reader.hf_dataset[idx]``: the row after LeRobot's ``hf_transform_to_torch``."""
-        item = {key: image[idx].to(self._float).div(255) for key, image in self._images.items()}
-        item.update((key, column[idx]) for key, column in self._columns.items())
-        return item
+        return sum(t.nbytes for part in (self._columns, self._images, self._videos) for t in part.values())
 
     def get_item(self, idx: int) -> dict:
         """``DatasetReader.get_item(idx)`` for the datasets this cache covers (see the module docstring)."""
-        item = self.row(idx)
+        # PNG frames come as float in [0, 1] (LeRobot's ToTensor); video frames as LeRobot's decoder
+        # returns them: uint8 when the dataset was opened with return_uint8 (as lerobot-train does).
+        item = {key: frames[idx].to(self._float).div(255) for key, frames in self._images.items()}
+        for key, frames in self._videos.items():
+            item[key] = frames[idx] if self._reader._return_uint8 else frames[idx].to(self._float) / 255
+        item.update((key, column[idx]) for key, column in self._columns.items())
         transforms = self._reader._image_transforms
         if transforms is not None:
-            for key in self._images:
+            for key in (*self._images, *self._videos):
                 item[key] = transforms(item[key])
         item["task"] = self._tasks[int(item["task_index"])]
         return item
@@ -77,8 +85,6 @@ def unsupported_reason(dataset) -> str | None:
         return "it is streamed or its rows are not loaded"
     if reader.delta_indices is not None:
         return "it reads several frames per item (delta_timestamps)"
-    if meta.video_keys:
-        return "its cameras are stored as video"
     if meta.depth_keys:
         return "it has depth cameras"
     import datasets
@@ -133,10 +139,36 @@ def _decode_images(column, feature, threads: int) -> torch.Tensor:
     return out
 
 
+def _decode_videos(dataset, key: str, table) -> torch.Tensor:
+    """Every frame of a video camera with LeRobot's decoder, one episode per call, as uint8 (N, C, H, W)."""
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    reader, meta = dataset.reader, dataset.meta
+    height, width, channels = meta.features[key]["shape"]
+    episodes = table.column("episode_index").to_numpy()
+    timestamps = table.column("timestamp").to_numpy()
+    out = torch.empty((len(episodes), channels, height, width), dtype=torch.uint8)
+    for episode in np.unique(episodes):
+        rows = np.flatnonzero(episodes == episode)
+        start = meta.episodes[int(episode)][f"videos/{key}/from_timestamp"]
+        path = reader.root / meta.get_video_file_path(int(episode), key)
+        query = [start + float(t) for t in timestamps[rows]]
+        out[torch.from_numpy(rows)] = decode_video_frames(
+            path, query, reader._tolerance_s, reader._video_backend, return_uint8=True
+        )
+    return out
+
+
 def _equal_items(a: dict, b: dict) -> bool:
     if a.keys() != b.keys():
         return False
-    return all(isinstance(b[k], torch.Tensor) and a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
+    for key, value in b.items():
+        if isinstance(value, torch.Tensor):
+            if not (a[key].dtype == value.dtype and torch.equal(a[key], value)):
+                return False
+        elif a[key] != value:
+            return False
+    return True
 
 
 def build_frame_cache(dataset, budget_bytes: int) -> tuple[FrameCache | None, str]:
@@ -151,7 +183,8 @@ def build_frame_cache(dataset, budget_bytes: int) -> tuple[FrameCache | None, st
     table = hf_dataset.data
     rows = len(hf_dataset)
     image_keys = [k for k, f in hf_dataset.features.items() if isinstance(f, datasets.Image)]
-    needed = sum(int(np.prod(dataset.meta.features[k]["shape"])) for k in image_keys) * rows
+    video_keys = list(dataset.meta.video_keys)
+    needed = sum(int(np.prod(dataset.meta.features[k]["shape"])) for k in (*image_keys, *video_keys)) * rows
     if needed > budget_bytes:
         return None, (
             f"not cached: its {rows} frames need {needed / 2**20:.0f} MB, over the budget of "
@@ -160,12 +193,20 @@ def build_frame_cache(dataset, budget_bytes: int) -> tuple[FrameCache | None, st
     started = time.perf_counter()
     threads = os.cpu_count() or 1
     images = {k: _decode_images(table.column(k), hf_dataset.features[k], threads) for k in image_keys}
+    videos = {k: _decode_videos(dataset, k, table) for k in video_keys}
     columns = {k: _column_tensor(table.column(k), f) for k, f in hf_dataset.features.items() if k not in image_keys}
     tasks = [str(name) for name in dataset.meta.tasks.index]
-    cache = FrameCache(reader, columns, images, tasks)
-    for idx in sorted({0, rows // 2, rows - 1})[:_CHECK_ROWS]:
-        if not _equal_items(cache.row(idx), hf_dataset[idx]):
-            return None, f"not cached: row {idx} decoded differently from LeRobot's reader"
+    cache = FrameCache(reader, columns, images, videos, tasks)
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    transforms = reader._image_transforms
+    reader.clear_image_transforms()  # compare untransformed items (transforms may be random)
+    try:
+        for idx in sorted({0, rows // 2, rows - 1})[:_CHECK_ROWS]:
+            if not _equal_items(cache.get_item(idx), DatasetReader.get_item(reader, idx)):
+                return None, f"not cached: row {idx} decoded differently from LeRobot's reader"
+    finally:
+        reader.set_image_transforms(transforms)
     seconds = time.perf_counter() - started
     return cache, f"decoded {rows} frames ({cache.nbytes / 2**20:.0f} MB) into memory in {seconds:.1f} s"
 

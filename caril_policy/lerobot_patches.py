@@ -77,6 +77,7 @@ PINNED: dict[str, tuple[PinnedSource, ...]] = {
     "frame_cache": (
         PinnedSource("lerobot.scripts.lerobot_train:train", "f2c2f33358951ced"),
         PinnedSource("lerobot.datasets.dataset_reader:DatasetReader.get_item", "9a2e7319df2a8c3d"),
+        PinnedSource("lerobot.datasets.dataset_reader:DatasetReader._query_videos", "cbd8ba469df2a2f7"),
         PinnedSource("lerobot.datasets.io_utils:hf_transform_to_torch", "9cd552f68db899c9"),
     ),
 }

@@ -126,6 +126,16 @@ def test_cached_items_are_lerobots_items(steering_dataset):
     assert not torch.equal(dataset[0]["observation.images.front"], plain[0]["observation.images.front"])
 
 
+@pytest.mark.parametrize("return_uint8", [True, False])
+def test_cached_video_items_are_lerobots_items(tmp_path, return_uint8):
+    videos = write_steering_dataset(tmp_path / "videos", episodes=2, frames=6, size=32, use_videos=True)
+    dataset = LeRobotDataset("local/synthetic", root=videos.root, return_uint8=return_uint8)
+    plain = _lerobot_items(dataset, range(len(dataset)))
+    assert plain[0]["observation.images.front"].dtype == (torch.uint8 if return_uint8 else torch.float32)
+    assert attach_frame_cache(dataset, budget_bytes=2**30)
+    _assert_same_items([dataset[i] for i in range(len(dataset))], plain)
+
+
 def test_cached_episode_subset_and_worker_processes(steering_dataset):
     dataset = LeRobotDataset("local/synthetic", root=steering_dataset.root, episodes=[1, 3])
     plain = _lerobot_items(dataset, range(len(dataset)))
@@ -137,7 +147,7 @@ def test_cached_episode_subset_and_worker_processes(steering_dataset):
     assert torch.equal(images, torch.stack([p["observation.images.front"] for p in plain]))
 
 
-def test_frame_cache_declines_what_it_cannot_serve(steering_dataset, tmp_path, monkeypatch):
+def test_frame_cache_declines_what_it_cannot_serve(steering_dataset, monkeypatch):
     cache, why = build_frame_cache(steering_dataset, budget_bytes=1000)
     assert cache is None and "over the budget" in why
     temporal = LeRobotDataset("local/synthetic", root=steering_dataset.root, delta_timestamps={"action": [0, 0.1]})
@@ -147,6 +157,3 @@ def test_frame_cache_declines_what_it_cannot_serve(steering_dataset, tmp_path, m
     dataset = LeRobotDataset("local/synthetic", root=steering_dataset.root)
     assert not attach_frame_cache(dataset)
     assert "get_item" not in vars(dataset.reader)
-    videos = write_steering_dataset(tmp_path / "videos", episodes=1, frames=4, size=32, use_videos=True)
-    cache, why = build_frame_cache(videos, budget_bytes=2**30)
-    assert cache is None and "video" in why
