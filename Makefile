@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml
 	$(MAKE) --no-print-directory system-deps && \
 	$(PYTHON) -m venv $(VENV) && \
 	$(BIN)/python -m pip install --upgrade pip && \
-	$(BIN)/python -m pip install -e ".[dev]" && \
+	$(BIN)/python -m pip install -e ".[dev,viz]" && \
 	echo $$(( $$(date +%s) - start )) > $(STAMP)  # the install's seconds, for the demo's timing.json
 
 # FFmpeg's shared libraries let torchcodec decode video datasets (and silence its traceback on import).

@@ -143,8 +143,8 @@ def _flag_value(argv: Sequence[str], flag: str) -> str | None:
 
 
 def _console_script(prog: str, module: str, output_flags: Sequence[str] = ("--output",)) -> Callable[[], int]:
-    def script() -> int:
-        return run_command(prog, importlib.import_module(module).main, output_flags=output_flags)
+    def script(argv: list[str] | None = None) -> int:
+        return run_command(prog, importlib.import_module(module).main, argv, output_flags=output_flags)
 
     script.__doc__ = f"The ``{prog}`` console script: ``{module}.main`` under :func:`run_command`."
     return script

@@ -161,3 +161,9 @@ def test_trial_metrics_of_a_departure(steering_policy):
     assert metrics["departure"] == 1.0 and not metrics["completed"]
     assert metrics["case2_share"] == 1.0 and 0 < metrics["completion"] < 0.5
     assert metrics["max_abs_lateral"] > 1.0 and metrics["frechet"] > 10
+
+
+def test_the_parsers_arm_names_are_the_arm_table():
+    from caril_policy.evaluation.arm_names import ARM_NAMES
+
+    assert ARM_NAMES == tuple(ARMS)

@@ -8,10 +8,13 @@ from pathlib import Path
 import pytest
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env
+from lerobot.utils.import_utils import register_third_party_plugins
 
 from caril_policy.cli_support import ConfigError
 from caril_policy.sim import World
 from tests.synthetic import pilotnet_policy
+
+register_third_party_plugins()  # what LeRobot's commands do first: imports lerobot_policy_caril
 
 BIN = Path(sys.executable).parent
 IMAGE = "observation.images.front"

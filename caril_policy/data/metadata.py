@@ -1,6 +1,7 @@
 """Dataset conventions shared by ``caril-collect``, ``caril-prepare``, the cards and the policy.
 
-Schema of a raw CARIL dataset (LeRobotDataset v3, images stored as PNG inside parquet, no video):
+Schema of a raw CARIL dataset (LeRobotDataset v3; the camera stored as PNG inside parquet, or as MP4
+video with ``caril-collect --storage video``):
 
 ================================  =======  =======  ===============================================
 column                            dtype    shape    meaning
@@ -24,31 +25,27 @@ Prepared datasets (``caril-prepare``) add provenance columns:
 ``source.episode_index`` (int64), ``source.frame_index`` (int64), ``source.flipped`` (bool).
 
 Steering is stored in ACTION units everywhere; the label scale is applied by the policy and only
-recorded here, in ``meta/caril.json`` (LeRobot's ``info.json`` drops unknown keys, while ``meta/``
-travels with the dataset to and from the Hub). The policy reads the top-level keys
-``steering_scale`` (float) and ``steering_range_rad`` (float) of that file.
+recorded, in ``meta/caril.json`` (read and written by :mod:`caril_policy.caril_metadata`, re-exported
+here with the rest of the data layer's schema).
 """
 
 from __future__ import annotations
 
-import json
-import math
-import os
 import re
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike
 
-from caril_policy.cli_support import BrokenFileError
-from caril_policy.json_values import to_jsonable
-from caril_policy.steering import bin_edges, saturated_share, steering_labels
+from caril_policy.caril_metadata import (  # noqa: F401  (re-exported: the data layer's schema)
+    CARIL_META_FILE,
+    CARIL_META_FORMAT,
+    caril_metadata_path,
+    read_caril_metadata,
+    write_caril_metadata,
+    write_text_atomic,
+)
 
-CARIL_META_FILE = "meta/caril.json"
-CARIL_META_FORMAT = "caril-dataset/1"
 DEFAULT_NUM_BINS = 11
 PAPER_SCALE = 4.0
 
@@ -62,6 +59,9 @@ EXPERT_STEERING_KEY = "ground_truth.expert_steering"
 SOURCE_EPISODE_KEY = "source.episode_index"
 SOURCE_FRAME_KEY = "source.frame_index"
 SOURCE_FLIPPED_KEY = "source.flipped"
+
+# How the camera is stored -> LeRobot's feature dtype: PNG inside parquet, or MP4 (LeRobot's encoder).
+STORAGES = {"png": "image", "video": "video"}
 
 QUANTILES = (0.01, 0.05, 0.10, 0.25, 0.50, 0.75, 0.90, 0.95, 0.99)
 
@@ -111,12 +111,14 @@ def parse_task(task: str) -> tuple[str, str]:
     return match["town"], match["route"]
 
 
-def raw_features(image_size: tuple[int, int], camera: str) -> dict[str, dict]:
-    """LeRobot feature spec of a raw CARIL dataset."""
+def raw_features(image_size: tuple[int, int], camera: str, storage: str = "png") -> dict[str, dict]:
+    """LeRobot feature spec of a raw CARIL dataset; ``storage`` (:data:`STORAGES`) is the camera's."""
+    if storage not in STORAGES:
+        raise ValueError(f"unknown storage {storage!r}; choose one of {list(STORAGES)}")
     height, width = image_size
     return {
         image_key(camera): {
-            "dtype": "image",
+            "dtype": STORAGES[storage],
             "shape": (height, width, 3),
             "names": ["height", "width", "channels"],
         },
@@ -170,57 +172,9 @@ def camera_keys(features: dict[str, dict]) -> list[str]:
     return [key for key, ft in features.items() if ft["dtype"] in ("image", "video")]
 
 
-# ----------------------------------------------------------------------------------------------
-# meta/caril.json
-
-
-def caril_metadata_path(root: str | Path) -> Path:
-    return Path(root) / CARIL_META_FILE
-
-
-def read_caril_metadata(root: str | Path) -> dict[str, Any]:
-    """The ``meta/caril.json`` of the dataset at ``root``.
-
-    Raises ``FileNotFoundError`` when the dataset has none and :class:`BrokenFileError` (a ``ValueError``)
-    naming the file when it is not valid JSON or lacks the keys the policy needs (``steering_scale``,
-    ``steering_range_rad``).
-    """
-    path = caril_metadata_path(root)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: not a CARIL dataset (record one with caril-collect)")
-    remedy = "restore it from the dataset's source, or write the dataset again (caril-collect, caril-prepare)"
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise BrokenFileError(f"{path} is not valid JSON ({error}); {remedy}") from None
-    for key in ("steering_scale", "steering_range_rad"):
-        value = meta.get(key) if isinstance(meta, dict) else None
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise BrokenFileError(f"{path}: '{key}' must be a positive number, got {value!r}; {remedy}")
-    return meta
-
-
-def write_caril_metadata(root: str | Path, meta: dict[str, Any]) -> Path:
-    """Write ``meta`` to ``<root>/meta/caril.json`` atomically (a reader never sees half a file)."""
-    for key in ("steering_scale", "steering_range_rad"):
-        if key not in meta:
-            raise ValueError(f"CARIL metadata needs '{key}'")
-    path = caril_metadata_path(root)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(to_jsonable(meta), indent=2) + "\n")
-    return path
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file: a reader (or a full disk) never leaves half a file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def uses_video(features: dict[str, dict]) -> bool:
+    """Whether a feature spec stores a camera as video (``LeRobotDataset.create(use_videos=...)``)."""
+    return any(ft["dtype"] == "video" for ft in features.values())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -229,6 +183,10 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 def class_histogram(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NUM_BINS) -> list[int]:
     """Counts per steering class of action-unit labels (bins and scale from ``caril_policy.steering``)."""
+    import torch
+
+    from caril_policy.steering import bin_edges, steering_labels
+
     if len(action) == 0:
         return [0] * num_bins
     labels = steering_labels(torch.from_numpy(np.asarray(action, dtype=np.float32)), scale, bin_edges(num_bins))
@@ -237,6 +195,10 @@ def class_histogram(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NU
 
 def label_summary(action: np.ndarray, scale: float, num_bins: int = DEFAULT_NUM_BINS) -> dict[str, Any]:
     """Histogram, saturated shares and quantiles of action-unit labels, for ``meta/caril.json``."""
+    import torch
+
+    from caril_policy.steering import bin_edges, saturated_share
+
     action = np.asarray(action, dtype=np.float32).reshape(-1)
     tensor = torch.from_numpy(action)
     summary: dict[str, Any] = {

@@ -24,6 +24,15 @@ import torch
 from lerobot.policies.factory import make_pre_post_processors
 
 from caril_policy.correction import correct_steering
+from caril_policy.evaluation.arm_names import (  # noqa: F401  (re-exported)
+    ALIASES,
+    DEFAULT_ARMS,
+    HANDOVER,
+    HANDOVER_SCORES,
+    MC_PASSES,
+    SHARED_RUN,
+    handover_name,
+)
 from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
 from caril_policy.modeling_caril import CarilPolicy
 from caril_policy.steering import bin_centers, to_action_units
@@ -45,10 +54,6 @@ DIAGNOSTICS = (
     "policy_action",
     "expert_driving",
 )
-# Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
-ALIASES = {"with_correction": "caril", "without_correction": "regression"}
-MC_PASSES = 10
-SHARED_RUN = "all_runs"  # the run name of a shared arm's trials
 MC_STREAM = 0x3C  # the MC-dropout masks' stream is derived from the trial's stream seed with this word
 
 
@@ -296,13 +301,6 @@ ARMS: dict[str, ArmSpec] = {
         ),
     )
 }
-DEFAULT_ARMS = ("caril", "caril_expected", "regression")
-HANDOVER = "handover"
-HANDOVER_SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std", "ensemble_std", RANDOM_SCORE)
-
-
-def handover_name(score: str, rate: float) -> str:
-    return f"{HANDOVER}:{score}:{rate:g}"
 
 
 def _handover_spec(name: str) -> ArmSpec:

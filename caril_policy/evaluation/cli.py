@@ -9,6 +9,8 @@ prepared test split. Closed loop: every arm (``--arms``) drives every condition'
 same for every arm and run); results are per run and pooled, with intervals and paired tests.
 """
 
+from __future__ import annotations
+
 import argparse
 import json
 import shutil
@@ -16,43 +18,25 @@ import sys
 import time
 from pathlib import Path
 
-import pandas as pd
-from tqdm import tqdm
-
 from caril_policy.cli_support import UsageError, parse_and_validate
-from caril_policy.configuration_caril import CarilConfig
-from caril_policy.evaluation.arms import (
-    ARMS,
+from caril_policy.evaluation.arm_names import (
+    ARM_NAMES,
     DEFAULT_ARMS,
     HANDOVER,
     HANDOVER_SCORES,
     MC_PASSES,
     SHARED_RUN,
-    ArmContext,
-    arm_spec,
-    check_arms,
     handover_name,
-    load_policy,
 )
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
-from caril_policy.evaluation.experiment import Protocol, condition_results, run_arm
-from caril_policy.evaluation.figures import write_figures
 from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE
-from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
-from caril_policy.evaluation.report import write_report
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
-from caril_policy.evaluation.uncertainty_quality import (
-    ensemble_frames,
-    failure_prediction,
-    offline_quality,
-    predict_frames,
-    thresholds,
-)
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.roads import TOWNS
 from caril_policy.sim.scenarios import DISTRIBUTIONS
 from caril_policy.sim.world import World
 
+# torch, LeRobot and the experiment load inside the functions that use them: --help answers at once.
 IMAGE_PREFIX = "observation.images."
 CHECKPOINT_CHOICES = ("last", "first,last")
 
@@ -111,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--handover-conditions", default="held_out", help="conditions the hand-over arms run in (comma-separated)"
     )
     source.add_argument(
-        "--arms", default=",".join(DEFAULT_ARMS), help=f"comma-separated, from {list(ARMS)} (default: %(default)s)"
+        "--arms", default=",".join(DEFAULT_ARMS), help=f"comma-separated, from {list(ARM_NAMES)} (default: %(default)s)"
     )
     world = parser.add_argument_group("the test scenarios")
     world.add_argument(
@@ -168,7 +152,7 @@ def resolve_runs(args) -> dict[str, dict[str, str]]:
     return runs
 
 
-def trained_world(config: CarilConfig) -> World:
+def trained_world(config) -> World:
     """The world a checkpoint's training data were recorded in (carried in its config), with the
     policy's camera, image size and steering range, and no step limit but the route's own."""
     key = config.image_feature_key
@@ -197,6 +181,10 @@ def training_dataset_root(checkpoint: str) -> Path | None:
 
 def validate(args) -> dict:
     """Everything the run needs, checked before any work starts."""
+    from caril_policy.configuration_caril import CarilConfig
+    from caril_policy.evaluation.arms import check_arms
+    from caril_policy.evaluation.experiment import Protocol
+
     for name, value, low in (
         ("--trials", args.trials, 1),
         ("--scenarios", args.scenarios, 1),
@@ -322,7 +310,21 @@ def _dataset(root: Path):
 
 def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) -> dict:
     """Offline metrics and every arm's closed-loop trials for one checkpoint label of every run."""
-    protocol: Protocol = plan["protocol"]
+    import pandas as pd
+    from tqdm import tqdm
+
+    from caril_policy.evaluation.arms import ArmContext, arm_spec, load_policy
+    from caril_policy.evaluation.experiment import condition_results, run_arm
+    from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
+    from caril_policy.evaluation.uncertainty_quality import (
+        ensemble_frames,
+        failure_prediction,
+        offline_quality,
+        predict_frames,
+        thresholds,
+    )
+
+    protocol = plan["protocol"]
     loaded = {run: load_policy(paths[label], args.device) for run, paths in plan["runs"].items()}
     baselines = {run: load_policy(paths[label], args.device) for run, paths in plan["baselines"].items()}
     sets = {"test": _dataset(plan["test_root"])} | {name: _dataset(root) for name, root in plan["offline_sets"].items()}
@@ -392,11 +394,17 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
 
 def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
+    import pandas as pd
+
+    from caril_policy.evaluation.arms import arm_spec
+    from caril_policy.evaluation.figures import write_figures
+    from caril_policy.evaluation.report import write_report
+
     output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
     shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True)
     started = time.perf_counter()
-    protocol: Protocol = plan["protocol"]
+    protocol = plan["protocol"]
     labels = list(next(iter(plan["runs"].values())))
     evaluated = {label: evaluate_checkpoint(label, plan, args, output, keep=label == labels[-1]) for label in labels}
     pd.concat([e["rows"] for e in evaluated.values()], ignore_index=True).to_csv(output / "trials.csv", index=False)

@@ -1,0 +1,29 @@
+"""The names around the arm table that the ``caril-eval`` parser needs, light to import (no torch).
+
+The table itself, with what each arm does, is :data:`caril_policy.evaluation.arms.ARMS`; its names are
+listed here for the command line's help only (a test keeps the two lists equal).
+"""
+
+from caril_policy.evaluation.handover import RANDOM_SCORE
+
+ARM_NAMES = (
+    "caril",
+    "caril_expected",
+    "regression",
+    "caril_calibrated",
+    "classification_only",
+    "mc_dropout",
+    "ensemble",
+    "regression_only",
+)
+DEFAULT_ARMS = ("caril", "caril_expected", "regression")
+# Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
+ALIASES = {"with_correction": "caril", "without_correction": "regression"}
+MC_PASSES = 10
+SHARED_RUN = "all_runs"  # the run name of a shared arm's trials
+HANDOVER = "handover"
+HANDOVER_SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std", "ensemble_std", RANDOM_SCORE)
+
+
+def handover_name(score: str, rate: float) -> str:
+    return f"{HANDOVER}:{score}:{rate:g}"
