@@ -166,4 +166,4 @@ def test_trial_metrics_of_a_departure(steering_policy):
 def test_the_parsers_arm_names_are_the_arm_table():
     from caril_policy.evaluation.arm_names import ARM_NAMES
 
-    assert ARM_NAMES == tuple(ARMS)
+    assert tuple(ARMS) == ARM_NAMES

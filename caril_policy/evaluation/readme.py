@@ -73,11 +73,12 @@ def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
         "",
         *departures_table(conditions, arms),
         "",
-        "Paired comparisons (same run and scenario; exact McNemar test on the discordant departures):",
+        f"Paired comparisons of `{arms[0]}` with the other arms (same run and scenario; exact McNemar test on the "
+        "discordant departures; every pair is in the report):",
         "",
-        *paired_table(conditions),
+        *paired_table(conditions, arms[0]),
         "",
-        *findings(conditions),
+        *findings(conditions, arms[0]),
         "",
         "Per training run:",
         "",
@@ -110,7 +111,7 @@ def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
             "",
             *departures_table(early, arms),
             "",
-            *findings(early),
+            *findings(early, arms[0]),
         ]
     return "\n".join(lines)
 

@@ -43,19 +43,20 @@ def departures_table(conditions: dict, arms: list[str]) -> list[str]:
     return lines
 
 
-def _pairs(conditions: dict):
+def _pairs(conditions: dict, first: str | None = None):
+    """(condition, a, b, pair) of every compared pair, or only those whose a is ``first``."""
     for name, condition in conditions.items():
         for key, pair in condition["paired"].items():
-            if "__vs__" in key:
+            if "__vs__" in key and (first is None or key.split("__vs__")[0] == first):
                 yield name, *key.split("__vs__"), pair
 
 
-def paired_table(conditions: dict) -> list[str]:
+def paired_table(conditions: dict, first: str | None = None) -> list[str]:
     lines = [
         "| condition | a vs b | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p | Fréchet a − b [m] |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, a, b, pair in _pairs(conditions):
+    for name, a, b, pair in _pairs(conditions, first):
         lines.append(
             f"| {name} | {a} vs {b} | {pair['n_pairs']} | {pair['rescued']} | {pair['lost']} | "
             f"{pair['mcnemar_p']:.3g} | {_interval(pair['frechet_difference'])} |"
@@ -63,10 +64,11 @@ def paired_table(conditions: dict) -> list[str]:
     return lines
 
 
-def findings(conditions: dict) -> list[str]:
-    """One sentence per pair of arms and condition, saying what is and is not significant at 0.05."""
+def findings(conditions: dict, first: str | None = None) -> list[str]:
+    """One sentence per pair of arms (whose a is ``first``, if given) and condition, saying what is and is
+    not significant at 0.05."""
     lines = []
-    for name, a, b, pair in _pairs(conditions):
+    for name, a, b, pair in _pairs(conditions, first):
         rate_a, rate_b = conditions[name]["arms"][a], conditions[name]["arms"][b]
         discordant = pair["rescued"] + pair["lost"]
         if discordant == 0:
