@@ -110,7 +110,7 @@ def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pip
             assert low <= stats["departure_rate"] <= high
             for metric in ("frechet", "dtw", "area", "curve_length", "completion"):
                 assert {"mean", "ci95"} <= set(stats[metric])
-            assert set(condition["runs"]) == {"seed_1", "seed_2"}
+            assert set(condition["runs"]) == {"seed_1", "seed_2", "all_runs"}  # all_runs: the shared ensemble
         pair = condition["paired"]["caril__vs__regression"]
         assert {"rescued", "lost", "mcnemar_p", "frechet_difference"} <= set(pair) and pair["n_pairs"] == 6
         assert set(condition["paired"]) >= {"caril__vs__caril_expected", "caril_expected__vs__regression"}

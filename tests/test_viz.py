@@ -3,6 +3,7 @@
 Needs the ``viz`` extra (rerun-sdk), which ``make install`` installs.
 """
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -22,5 +23,7 @@ def test_dataset_viz_saves_a_recording_of_one_episode(tmp_path):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     store = RrdReader(tmp_path / "viz" / "local_raw_episode_1.rrd").store()
     assert set(store.schema().entity_paths()) == {"/observation.images.front", "/action"}
-    summary = str(store.summary())
-    assert "/observation.images.front rows=12 " in summary and "/action rows=12 " in summary  # one episode
+    summary = str(store.summary())  # a line per chunk: "<entity> rows=<n> ..."; rerun may split an entity
+    for entity in ("/observation.images.front", "/action"):
+        rows = sum(int(n) for n in re.findall(rf"{re.escape(entity)} rows=(\d+) ", summary))
+        assert rows == 12, summary  # the 12 frames of one episode
