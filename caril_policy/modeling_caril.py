@@ -184,12 +184,13 @@ class CarilPolicy(PreTrainedPolicy):
 
 
 def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
-    """Take ``steering_scale`` / ``steering_range_rad`` from the dataset when unset.
+    """Take ``steering_scale`` / ``steering_range_rad`` (and ``world``) from the dataset when unset.
 
     A CARIL dataset records both in ``meta/caril.json``. Any other LeRobotDataset gets the scale from
     its action statistics (``q01`` / ``q99`` in ``meta/stats.json``: about 1% of the labels clip at
     each end, see :func:`~caril_policy.steering.steering_scale_from_quantiles`) and no steering range.
-    The values end up in the config, hence in every checkpoint's ``config.json``.
+    ``world`` (the driving world the data were recorded in) comes from ``meta/caril.json`` only. The values
+    end up in the config, hence in every checkpoint's ``config.json``.
     """
     recorded = {}
     if dataset_meta is not None and caril_metadata_path(dataset_meta.root).is_file():
