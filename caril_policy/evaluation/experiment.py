@@ -14,7 +14,7 @@ import pandas as pd
 
 from caril_policy.evaluation.arms import HANDOVER, SHARED_RUN, ArmContext, aliased, arm_spec
 from caril_policy.evaluation.conditions import Condition
-from caril_policy.evaluation.handover import RANDOM_SCORE, handover_metrics
+from caril_policy.evaluation.handover import RANDOM_SCORE, handover_metrics, logged_score
 from caril_policy.evaluation.rollout import Trial, run_trials
 from caril_policy.evaluation.route_metrics import SHAPE_METRICS, driving_metrics, route_similarity, trim_at_goal
 from caril_policy.evaluation.statistics import (
@@ -148,7 +148,7 @@ def run_arm(
 def step_scores(trial: Trial, key: dict, fps: int) -> pd.DataFrame:
     """The trial's uncertainty scores per step with the steps left until it departed (inf: never)."""
     log = trial.steps
-    scores = {name: (1.0 - log["confidence"] if name == "one_minus_max_p" else log[name]).to_numpy() for name in SCORES}
+    scores = {name: logged_score(log, name).to_numpy() for name in SCORES}
     left = (len(log) - log["step"].to_numpy()) if trial.off_road else np.full(len(log), np.inf)
     scores = {name: values for name, values in scores.items() if not np.isnan(values).all()}  # the arm's own
     return pd.DataFrame({**key, "step": log["step"].to_numpy(), "steps_to_departure": left, "fps": fps, **scores})

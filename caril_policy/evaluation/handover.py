@@ -14,6 +14,12 @@ HANDOVER_STREAM = 0x4A  # the random baseline's stream is derived from the trial
 DEFAULT_HOLD = 10  # [steps]: 1 s at 10 Hz
 
 
+def logged_score(diagnostics, name: str):
+    """Score ``name`` from per-step diagnostics (a dict of arrays or a trial log), which hold CARIL's
+    confidence as ``confidence`` (max p) and every other score under its own name."""
+    return 1.0 - diagnostics["confidence"] if name == "one_minus_max_p" else diagnostics[name]
+
+
 def threshold_for_rate(values: np.ndarray, rate: float) -> float:
     """The score value exceeded by a share ``rate`` of ``values`` (its ``1 - rate`` quantile)."""
     if not 0.0 < rate < 1.0:
@@ -39,10 +45,8 @@ class HandoverArm:
         action, diagnostics = self.base.act(observation, rows, expert)
         if self.score == RANDOM_SCORE:
             scores = np.array([self.rngs[r].random() for r in rows] + [0.0] * (len(action) - len(rows)))
-        elif self.score == "one_minus_max_p":
-            scores = 1.0 - diagnostics["confidence"]
         else:
-            scores = diagnostics[self.score]
+            scores = logged_score(diagnostics, self.score)
         driving = np.zeros(len(action))
         for j, r in enumerate(rows):
             if scores[j] > self.threshold:
