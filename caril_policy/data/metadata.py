@@ -59,6 +59,9 @@ EXPERT_STEERING_KEY = "ground_truth.expert_steering"
 SOURCE_EPISODE_KEY = "source.episode_index"
 SOURCE_FRAME_KEY = "source.frame_index"
 SOURCE_FLIPPED_KEY = "source.flipped"
+DAGGER_ROUND_KEY = "dagger.round"
+DAGGER_SCORE_KEY = "dagger.score"
+DAGGER_EXPERT_KEY = "dagger.expert_driving"
 
 # How the camera is stored -> LeRobot's feature dtype: PNG inside parquet, or MP4 (LeRobot's encoder).
 STORAGES = {"png": "image", "video": "video"}
@@ -76,6 +79,9 @@ COLUMN_DOCS: dict[str, str] = {
     SOURCE_EPISODE_KEY: "episode_index of the frame in the raw dataset it was taken from",
     SOURCE_FRAME_KEY: "frame_index of the frame in the raw dataset it was taken from",
     SOURCE_FLIPPED_KEY: "true for a horizontally mirrored copy (image columns reversed, signed values negated)",
+    DAGGER_ROUND_KEY: "caril-dagger round that added the frame (0: the original demonstrations)",
+    DAGGER_SCORE_KEY: "the round's uncertainty score at the frame (NaN for strategies without one)",
+    DAGGER_EXPERT_KEY: "true where the expert was driving (demonstrations, take-overs), false where the policy was",
 }
 
 # Columns whose sign flips when the image is mirrored left-right, and which of their components.
@@ -165,6 +171,15 @@ def provenance_features() -> dict[str, dict]:
         SOURCE_EPISODE_KEY: {"dtype": "int64", "shape": (1,), "names": None},
         SOURCE_FRAME_KEY: {"dtype": "int64", "shape": (1,), "names": None},
         SOURCE_FLIPPED_KEY: {"dtype": "bool", "shape": (1,), "names": None},
+    }
+
+
+def dagger_features() -> dict[str, dict]:
+    """The provenance columns ``caril-dagger`` adds to a training dataset."""
+    return {
+        DAGGER_ROUND_KEY: {"dtype": "int64", "shape": (1,), "names": None},
+        DAGGER_SCORE_KEY: {"dtype": "float32", "shape": (1,), "names": None},
+        DAGGER_EXPERT_KEY: {"dtype": "bool", "shape": (1,), "names": None},
     }
 
 

@@ -77,9 +77,12 @@ def run_trials(
     world: World,
     stream_seeds: list[int],
     record_frames_of: int | None = None,
+    on_step=None,
 ) -> list[Trial]:
     """Drive every scenario in ``world`` with ``arm``, all in one batch; ``stream_seeds[i]`` seeds the
-    arm's random stream of trial i. ``record_frames_of`` keeps the camera frames of that trial index."""
+    arm's random stream of trial i. ``record_frames_of`` keeps the camera frames of that trial index;
+    ``on_step(i, image, info, record)`` sees every step of trial i: the camera image and env info the
+    action was chosen from, and the step's log record."""
     if len(stream_seeds) != len(scenarios):
         raise ValueError(f"need one stream seed per scenario, got {len(stream_seeds)} for {len(scenarios)}")
     envs = [CarilDrivingEnv(route=scenario.route, world=world) for scenario in scenarios]
@@ -111,6 +114,8 @@ def run_trials(
             observations[i], _, terminated, truncated, infos[i] = envs[i].step(action[row])
             record["applied_action"] = infos[i]["applied_action"]
             logs[i].append(record)
+            if on_step is not None:
+                on_step(i, images[row], info, record)
             if not (terminated or truncated):
                 still_active.append(i)
         active = still_active

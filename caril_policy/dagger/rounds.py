@@ -1,0 +1,254 @@
+"""The rounds of a caril-dagger run, one strategy after the other, each stage resumable.
+
+A round ``r`` of a strategy: (1) drive ``scenarios_per_round`` new roads of the training distribution
+(the same roads for every strategy) and (2) label at most ``budget`` of the visited states with the
+expert (:mod:`caril_policy.dagger.strategies`) -> ``labels/``; (3) append them to the previous round's
+dataset -> ``dataset/``; (4) continue training the previous round's checkpoint with ``lerobot-train
+--policy.path`` for ``steps`` steps -> ``train/``; (5) evaluate the new checkpoint -> ``eval.json``.
+Each stage's output appears (by rename) only when it is complete, so ``--resume`` reruns the first
+missing stage and everything after it; a stage's inputs are the previous stages' files, so a resumed
+run writes the same datasets as an uninterrupted one.
+
+Layout of ``output``: ``settings.json``; ``base/`` (round 0: the training split with the provenance
+columns); ``initial_eval.json`` (the starting checkpoint, shared by all strategies); and
+``<strategy>/round_<r>/{labels,dataset,train,eval.json}``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from caril_policy.caril_metadata import write_text_atomic
+from caril_policy.dagger.aggregated_dataset import append, read_round_record, write_base, write_labels
+from caril_policy.dagger.strategies import Strategy, expert_visits, parse_strategy, policy_visits
+from caril_policy.json_values import to_jsonable
+
+STREAM = "dagger"  # the scenario stream of the rounds' roads (recording and evaluation have their own)
+EVAL_ARM = "caril"
+TEST_INTERRUPT_ENV = "CARIL_DAGGER_TEST_INTERRUPT"  # "<strategy>:<round>:<stage>": SIGKILL after that stage
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything that fixes a run's results (``settings.json``; ``--resume`` needs the same)."""
+
+    checkpoint: str  # the starting policy's pretrained_model directory
+    dataset: str  # the prepared training split it was trained on
+    val_dataset: str | None  # validation frames: the hand-over thresholds
+    strategies: tuple[str, ...]
+    rounds: int
+    budget: int  # expert labels per round
+    scenarios_per_round: int
+    steps: int  # training steps per round
+    distribution: str
+    eval_condition: str
+    eval_scenarios: int
+    handover_rate: float
+    hold: int
+    mc_passes: int
+    max_steps: int | None
+    seed: int
+
+    def to_dict(self) -> dict:
+        return to_jsonable(asdict(self))
+
+
+def strategy_dir(output: Path, strategy: str) -> Path:
+    return output / strategy.replace(":", "_")
+
+
+def round_dir(output: Path, strategy: str, round_index: int) -> Path:
+    return strategy_dir(output, strategy) / f"round_{round_index}"
+
+
+def checkpoint_of(output: Path, settings: Settings, strategy: str, round_index: int) -> str:
+    """The policy after ``round_index`` rounds of ``strategy`` (round 0: the starting checkpoint)."""
+    if round_index == 0:
+        return settings.checkpoint
+    return str(round_dir(output, strategy, round_index) / "train" / "checkpoints" / "last" / "pretrained_model")
+
+
+def dataset_of(output: Path, strategy: str, round_index: int) -> Path:
+    return output / "base" if round_index == 0 else round_dir(output, strategy, round_index) / "dataset"
+
+
+def round_scenarios(settings: Settings, round_index: int):
+    """Round ``round_index``'s roads: the next ``scenarios_per_round`` of the dagger stream."""
+    from caril_policy.sim import draw_scenario
+
+    first = (round_index - 1) * settings.scenarios_per_round
+    return [
+        draw_scenario(settings.distribution, first + i, settings.seed, STREAM)
+        for i in range(settings.scenarios_per_round)
+    ]
+
+
+def _world(loaded, settings: Settings):
+    from caril_policy.evaluation.cli import trained_world
+
+    return trained_world(loaded.policy.config).replace(max_steps=settings.max_steps)
+
+
+def _interrupt(strategy: str, round_index: int, stage: str) -> None:
+    if os.environ.get(TEST_INTERRUPT_ENV) == f"{strategy}:{round_index}:{stage}":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _stream_seeds(scenarios) -> list[int]:
+    from caril_policy.evaluation.experiment import stream_seed
+
+    return [stream_seed(s, EVAL_ARM, 0) for s in scenarios]
+
+
+def visit_and_choose(settings: Settings, strategy: Strategy, loaded, scenarios, noise: dict, round_index: int):
+    """Drive the round's roads as ``strategy`` says; the visited frames, the chosen ones and a summary."""
+    from caril_policy.evaluation.arms import CarilArm
+    from caril_policy.evaluation.handover import HandoverArm, threshold_for_rate
+
+    world = _world(loaded, settings)
+    threshold = None
+    if strategy.driver == "expert":
+        visits = expert_visits(scenarios, world, noise)
+    else:
+        arm = CarilArm(loaded, correction=True, mc_passes=settings.mc_passes, monitor_mc=strategy.score == "mc_std")
+        if strategy.driver == "handover":
+            threshold = threshold_for_rate(_validation_scores(settings, loaded)[strategy.score], settings.handover_rate)
+            arm = HandoverArm(arm, strategy.score, threshold, settings.hold)
+        visits = policy_visits(arm, scenarios, world, _stream_seeds(scenarios), strategy.score)
+    chosen = strategy.select(visits, settings.budget)
+    driving = np.array([v["expert_driving"] for v in visits], dtype=bool)
+    record = {
+        "round": round_index,
+        "strategy": strategy.name,
+        "score": strategy.score,
+        "threshold": threshold,
+        "scenarios": [s.key for s in scenarios],
+        "visited": len(visits),
+        "visited_expert_share": float(driving.mean()),
+        "labels": len(chosen),
+        "labels_expert_driving": int(driving[chosen].sum()),
+    }
+    return visits, chosen, record
+
+
+def _validation_scores(settings: Settings, loaded) -> dict:
+    from lerobot.datasets import LeRobotDataset
+
+    from caril_policy.evaluation.uncertainty_quality import predict_frames
+
+    root = Path(settings.val_dataset)
+    return predict_frames(loaded, LeRobotDataset(repo_id=f"local/{root.name}", root=root), settings.mc_passes)
+
+
+def train_round(settings: Settings, previous: str, dataset: Path, output: Path, repo_id: str, seed: int) -> None:
+    """Continue training ``previous`` on ``dataset`` with lerobot-train (the starting run's settings); its
+    output goes to ``<output>.log``."""
+    staging = output.with_name(output.name + ".writing")
+    shutil.rmtree(staging, ignore_errors=True)
+    command = [
+        str(Path(sys.executable).parent / "lerobot-train"),
+        f"--config_path={Path(settings.checkpoint) / 'train_config.json'}",
+        f"--policy.path={previous}",
+        f"--dataset.root={dataset.resolve()}",
+        f"--dataset.repo_id={repo_id}",
+        f"--output_dir={staging}",
+        f"--steps={settings.steps}",
+        f"--save_freq={settings.steps}",
+        f"--seed={seed}",
+    ]
+    log = output.with_name(output.name + ".log")
+    with log.open("w") as stream:
+        code = subprocess.run(command, stdout=stream, stderr=subprocess.STDOUT).returncode
+    if code != 0:
+        tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
+        raise RuntimeError(
+            f"lerobot-train failed (exit code {code}) training {output} (log {log}):\n{tail}\nfix the cause and "
+            "rerun with --resume (finished stages are kept)"
+        )
+    os.rename(staging, output)
+
+
+def evaluate(settings: Settings, checkpoint: str) -> dict:
+    """Departures of the CARIL arm on the evaluation condition's scenarios (the same for every checkpoint)."""
+    from caril_policy.evaluation.arms import CarilArm, load_policy
+    from caril_policy.evaluation.conditions import CONDITIONS
+    from caril_policy.evaluation.rollout import run_trials
+    from caril_policy.evaluation.statistics import wilson_interval
+    from caril_policy.sim import draw_scenarios
+
+    loaded = load_policy(checkpoint)
+    condition = CONDITIONS[settings.eval_condition]
+    scenarios = draw_scenarios(condition.suite, settings.eval_scenarios, settings.seed, "eval")
+    world = condition.world(_world(loaded, settings))
+    trials = run_trials(CarilArm(loaded, correction=True), scenarios, world, _stream_seeds(scenarios))
+    departed = [bool(t.off_road) for t in trials]
+    return {
+        "checkpoint": checkpoint,
+        "condition": condition.name,
+        "scenarios": [t.scenario.key for t in trials],
+        "departed": departed,
+        "departures": sum(departed),
+        "n": len(departed),
+        "departure_rate": sum(departed) / len(departed),
+        "ci95": wilson_interval(sum(departed), len(departed)),
+    }
+
+
+def _write_json(path: Path, value: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, json.dumps(to_jsonable(value), indent=2))
+
+
+def run_rounds(settings: Settings, output: Path, noise: dict, log=print) -> None:
+    """Every missing stage of every strategy's rounds (see the module docs)."""
+    from caril_policy.evaluation.arms import load_policy
+
+    if not (output / "base").exists():
+        log("round 0: the training split with provenance columns ...")
+        write_base(Path(settings.dataset), output / "base", "local/dagger_base")
+    if not (output / "initial_eval.json").exists():
+        log(f"evaluating the starting checkpoint on {settings.eval_scenarios} {settings.eval_condition} scenarios ...")
+        _write_json(output / "initial_eval.json", evaluate(settings, settings.checkpoint))
+    for name in settings.strategies:
+        strategy = parse_strategy(name)
+        for r in range(1, settings.rounds + 1):
+            here = round_dir(output, name, r)
+            here.mkdir(parents=True, exist_ok=True)
+            started = time.perf_counter()
+            repo_id = f"local/dagger_{name.replace(':', '_')}_round_{r}"
+            if not (here / "labels").exists():
+                scenarios = round_scenarios(settings, r)
+                loaded = load_policy(checkpoint_of(output, settings, name, r - 1))
+                visits, chosen, record = visit_and_choose(settings, strategy, loaded, scenarios, noise, r)
+                write_labels(here / "labels", f"{repo_id}_labels", output / "base", visits, chosen, scenarios, record)
+                log(
+                    f"{name} round {r}: visited {record['visited']} states on {len(scenarios)} roads "
+                    f"(expert driving {record['visited_expert_share']:.0%}), labelled {record['labels']}"
+                )
+                _interrupt(name, r, "labels")
+            if not (here / "dataset").exists():
+                record = read_round_record(here / "labels")
+                append(dataset_of(output, name, r - 1), here / "labels", here / "dataset", repo_id, record)
+                _interrupt(name, r, "dataset")
+            if not (here / "train").exists():
+                log(f"{name} round {r}: lerobot-train, {settings.steps} steps from the last checkpoint ...")
+                previous = checkpoint_of(output, settings, name, r - 1)
+                train_round(settings, previous, here / "dataset", here / "train", repo_id, settings.seed + r)
+                _interrupt(name, r, "train")
+            if not (here / "eval.json").exists():
+                result = evaluate(settings, checkpoint_of(output, settings, name, r))
+                _write_json(here / "eval.json", result)
+                log(
+                    f"{name} round {r}: {result['departures']}/{result['n']} departures "
+                    f"({time.perf_counter() - started:.0f} s)"
+                )
