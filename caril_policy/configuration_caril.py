@@ -7,7 +7,7 @@ from pathlib import Path
 from huggingface_hub.utils import HFValidationError, validate_repo_id
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_IMAGES
 
 from caril_policy.backbones import BACKBONES, IMAGENET, PAPER_FROZEN_UNITS, check_weights
 from caril_policy.cli_support import BrokenFileError, ConfigError
@@ -45,7 +45,8 @@ class CarilConfig(PreTrainedConfig):
             the driving world the data came from. Not used by the network.
         world: The driving world the training data were recorded in (the dataset's ``meta/caril.json``
             ``"world"``, a :class:`~caril_policy.sim.world.World` as a dict), so that the checkpoint
-            carries it to ``caril-eval`` whatever directory that runs from. Not used by the network.
+            carries it to ``caril-eval`` and ``lerobot-eval --env.type=caril_driving`` (which refuse another
+            steering range, image size or camera; see :meth:`trained_world`). Not used by the network.
 
     Loss: ``regression_loss_weight * MSE + classification_loss_weight * cross-entropy`` [0.5, 0.5].
 
@@ -191,6 +192,28 @@ class CarilConfig(PreTrainedConfig):
         if len(images) > 1:
             raise ValueError(f"several image features {images}; choose one with --policy.image_key")
         return images[0]
+
+    def trained_world(self, fallback=None):
+        """The :class:`~caril_policy.sim.world.World` the policy was trained in, or ``None`` when the
+        checkpoint records none (``world`` unset: trained before worlds travelled with checkpoints, or not
+        on caril-collect data) and no ``fallback`` world is given.
+
+        It is the recorded ``world`` (else ``fallback``) with what the policy itself was trained on: the
+        camera of the ``observation.images.<camera>`` feature it drives from, that feature's image size and
+        ``steering_range_rad`` (when set); no step limit but the route's own.
+        """
+        from caril_policy.sim.world import World
+
+        if self.world is None and fallback is None:
+            return None
+        recorded = World.from_dict(self.world) if self.world is not None else fallback
+        key = self.image_feature_key
+        changes = {"image_size": tuple(self.image_features[key].shape[1:]), "max_steps": None}
+        if key.startswith(f"{OBS_IMAGES}."):
+            changes["camera"] = key.removeprefix(f"{OBS_IMAGES}.")
+        if self.steering_range_rad is not None:
+            changes["steering_range"] = self.steering_range_rad
+        return recorded.replace(**changes)
 
     def validate_features(self) -> None:
         image_shape = self.image_features[self.image_feature_key].shape

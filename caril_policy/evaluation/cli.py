@@ -160,14 +160,7 @@ def trained_world(config) -> World:
         raise UsageError(f"the policy drives from {key!r}; the driving world provides {IMAGE_PREFIX}<camera>")
     if config.steering_range_rad is None:
         raise UsageError("the checkpoint records no steering_range_rad; it was not trained on a caril-collect dataset")
-    _, height, width = config.image_features[key].shape
-    recorded = World.from_dict(config.world) if config.world else World()
-    return recorded.replace(
-        camera=key.removeprefix(IMAGE_PREFIX),
-        image_size=(height, width),
-        steering_range=config.steering_range_rad,
-        max_steps=None,
-    )
+    return config.trained_world(fallback=World())
 
 
 def training_dataset_root(checkpoint: str) -> Path | None:

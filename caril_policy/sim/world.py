@@ -5,18 +5,25 @@ config, ``caril-collect`` (which writes it into ``meta/caril.json`` as ``"world"
 generator and ``caril-eval`` (which reads it back from the training data, as is) all take a
 ``World``; a change of setting is ``world.replace(name=value)``, never a renamed dict.
 
+A policy is driven only in the world it was trained in as far as :data:`POLICY_SETTINGS` go (the steering
+angle of its actions, its camera and image size): :meth:`World.differences` is the one comparison, used by
+LeRobot's ``caril_driving`` env config (which refuses a mismatch unless told otherwise).
+
 What a world does NOT hold: the road (a :class:`~caril_policy.sim.roads.RouteSpec`, from a town or a
 scenario) and the episode's seed (spawn offset and disturbance are drawn from it at reset).
 """
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from numbers import Integral, Real
 from typing import Any
 
 IMAGE_SIDES = (16, 1024)
 MAX_SPEED = 40.0  # [m/s], highway-env's Vehicle.MAX_SPEED (tested)
+# The settings a policy learnt and cannot be driven without: what its action means and what it sees.
+POLICY_SETTINGS = ("steering_range", "image_size", "camera")
 
 
 @dataclass(frozen=True)
@@ -82,6 +89,18 @@ class World:
         if unknown:
             raise ValueError(f"unknown world setting(s) {unknown}; valid: {[f.name for f in dataclasses.fields(self)]}")
         return dataclasses.replace(self, **changes)
+
+    def differences(self, other: "World", names: Sequence[str] = POLICY_SETTINGS) -> dict[str, tuple[Any, Any]]:
+        """``{name: (self's value, other's value)}`` for each setting in ``names`` that differs (numbers
+        compared with ``math.isclose``)."""
+        differing = {}
+        for name in names:
+            mine, theirs = getattr(self, name), getattr(other, name)
+            numbers = isinstance(mine, Real) and isinstance(theirs, Real)
+            same = math.isclose(mine, theirs) if numbers else mine == theirs
+            if not same:
+                differing[name] = (mine, theirs)
+        return differing
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready fields (``image_size`` as a list)."""
