@@ -21,6 +21,12 @@ benchmarks/README.md):
 Training: :func:`install_lerobot_train_frame_cache` (run when LeRobot imports the plugin) makes
 ``lerobot-train`` serve a CARIL policy's training (and eval-split) datasets from decoded frames in
 memory (:mod:`caril_policy.frame_cache`); any other policy trains as LeRobot ships it.
+
+Evaluation: :func:`install_lerobot_eval_world_check` (run when LeRobot imports the plugin) makes
+``lerobot-eval`` refuse, while it parses its flags, to drive a CARIL policy in a ``caril_driving`` world
+with another steering range, image size or camera than it was trained with (unless
+``--env.allow_world_mismatch=true``); every other pairing of policy and env runs as LeRobot ships it.
+The only patch that changes behaviour rather than speed.
 """
 
 from __future__ import annotations
@@ -80,6 +86,7 @@ PINNED: dict[str, tuple[PinnedSource, ...]] = {
         PinnedSource("lerobot.datasets.dataset_reader:DatasetReader._query_videos", "cbd8ba469df2a2f7"),
         PinnedSource("lerobot.datasets.io_utils:hf_transform_to_torch", "9cd552f68db899c9"),
     ),
+    "eval_world_check": (PinnedSource("lerobot.configs.eval:EvalPipelineConfig.__post_init__", "5e0b2b6e2ea219ff"),),
 }
 
 
@@ -263,4 +270,36 @@ def install_lerobot_train_frame_cache() -> bool:
     make_train_eval_datasets._caril_frame_cache = True
     module.make_train_eval_datasets = make_train_eval_datasets
     logging.getLogger(__name__).debug("lerobot-train: CARIL frame cache installed")
+    return True
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+
+
+def install_lerobot_eval_world_check() -> bool:
+    """Follow ``EvalPipelineConfig.__post_init__`` (where lerobot-eval loads ``--policy.path``) with the
+    ``caril_driving`` env config's :meth:`~caril_policy.sim.lerobot_env.CarilDrivingEnvConfig.check_policy`,
+    so that a CARIL policy and a driving world it was not trained in are refused while the command line is
+    parsed (``error: ...``, exit code 1), before any env, policy or rollout is made. LeRobot has no hook that
+    sees both configs: ``make_env`` and ``get_env_processors`` get the env's only, ``make_policy`` does not pass
+    it on. True if installed."""
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    original = EvalPipelineConfig.__post_init__
+    if getattr(original, "_caril_world_check", False):
+        return True
+    if not patch_applies("eval_world_check"):
+        return False
+
+    @functools.wraps(original)
+    def __post_init__(self) -> None:
+        original(self)
+        from caril_policy.sim.lerobot_env import CarilDrivingEnvConfig
+
+        if isinstance(self.env, CarilDrivingEnvConfig):
+            self.env.check_policy(self.policy)
+
+    __post_init__._caril_world_check = True
+    EvalPipelineConfig.__post_init__ = __post_init__
     return True

@@ -1,12 +1,14 @@
 """Entry point LeRobot imports by distribution name; all the code lives in `caril_policy`.
 
 Importing it registers the "caril" policy, the "exponential_decay" scheduler and the ``caril_driving``
-env, and, inside ``lerobot-train``, adds the decoded-frame cache to CARIL's training datasets
+env, and, inside ``lerobot-train``, adds the decoded-frame cache to CARIL's training datasets, and makes
+``lerobot-eval`` refuse a driving world the CARIL policy was not trained in
 (:mod:`caril_policy.lerobot_patches`).
 """
 
 from caril_policy import register
-from caril_policy.lerobot_patches import install_lerobot_train_frame_cache
+from caril_policy.lerobot_patches import install_lerobot_eval_world_check, install_lerobot_train_frame_cache
 
 register()
 install_lerobot_train_frame_cache()
+install_lerobot_eval_world_check()
