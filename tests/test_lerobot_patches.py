@@ -1,4 +1,4 @@
-"""CARIL's changes to LeRobot's and datasets' code: pinned to the installed versions, and nothing but faster."""
+"""CARIL's changes to LeRobot's and datasets' code: pinned to the installed versions; all but one only faster."""
 
 from __future__ import annotations
 
