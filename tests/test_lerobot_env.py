@@ -89,6 +89,10 @@ def test_the_env_config_checks_a_caril_policy_against_its_world(caplog):
         make(camera="bev").check_policy(trained)
     make(speed=12.0).check_policy(trained)  # not a setting the policy learnt
     make(camera="bev").check_policy(None)  # lerobot-eval without --policy.path: a policy from scratch
+    broken = caril_config(World())
+    broken.world["camera"] = "rear"
+    with pytest.raises(ConfigError, match=r"^--policy\.path: the checkpoint's training world .* unknown camera 'rear'"):
+        make().check_policy(broken)
     with caplog.at_level("INFO", logger="root"):
         make(camera="bev").check_policy(unrecorded)
         make(camera="bev", allow_world_mismatch=True).check_policy(trained)

@@ -108,12 +108,17 @@ class CarilDrivingEnvConfig(EnvConfig):
         Raises :class:`~caril_policy.cli_support.ConfigError` (naming each ``--env.*`` flag, the policy's value
         and the env's) when the steering range, image size or camera differ from the policy's
         :meth:`~caril_policy.configuration_caril.CarilConfig.trained_world`; with ``allow_world_mismatch``
-        it logs that as a warning instead. A CARIL checkpoint that records no world passes with a note;
-        another policy (or none) passes silently.
+        it logs that as a warning instead. A checkpoint's invalid world is a ``ConfigError`` too; one that
+        records no world passes with a note; another policy (or none) passes silently.
         """
         if not isinstance(policy_config, CarilConfig):
             return
-        trained = policy_config.trained_world()
+        try:
+            trained = policy_config.trained_world()
+        except ValueError as error:
+            raise ConfigError(
+                f"--policy.path: the checkpoint's training world (its config.json 'world') is not valid: {error}"
+            ) from None
         if trained is None:
             logging.info(
                 "--env.type=%s: the policy's checkpoint records no training world (trained before worlds "
