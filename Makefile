@@ -12,6 +12,13 @@ DEMO_CHECKPOINTS ?= last
 DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,mc_dropout,ensemble
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
+DEMO_POINTS ?= 100
+# make dagger: data aggregation from the demo's first training run (bc, dagger and confidence strategies).
+DAGGER_STRATEGIES ?= bc,dagger,confidence:one_minus_max_p,confidence:mc_std
+DAGGER_ROUNDS ?= 2
+DAGGER_LABELS ?= 500
+DAGGER_ROADS ?= 8
+DAGGER_STEPS ?= 300
 RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
 # With DEMO_REGRESSION_ONLY=1: a second training configuration (classification loss weight 0) per seed.
 REGRESSION_ONLY_EVAL = $(if $(filter 1,$(DEMO_REGRESSION_ONLY)),$(foreach run,$(RUN_SEEDS),--regression-only-dir \
@@ -21,7 +28,7 @@ REGRESSION_ONLY_EVAL = $(if $(filter 1,$(DEMO_REGRESSION_ONLY)),$(foreach run,$(
 PYTHON ?= $(shell for c in python3.13 python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.1[2-9]*/bin/python 2>/dev/null); do \
 	if command -v $$c >/dev/null 2>&1 && $$c -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then echo $$c; break; fi; done)
 
-.PHONY: install system-deps demo experiment readme test lint bench clean
+.PHONY: install system-deps demo dagger experiment readme test lint bench clean
 
 install: $(STAMP)
 
@@ -74,7 +81,8 @@ demo: $(STAMP)
 	&& $(BIN)/caril-eval $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run)) \
 		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
 		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) \
-		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --output $(DEMO_DIR)/eval --overwrite \
+		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --n-points $(DEMO_POINTS) \
+		--output $(DEMO_DIR)/eval --overwrite \
 	&& t4=$$(date +%s) \
 	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
 		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$((t4-t3)) $$((t4-t0)) \
@@ -82,11 +90,22 @@ demo: $(STAMP)
 	@echo "report:  $(DEMO_DIR)/eval/report.md"
 	@echo "results: $(DEMO_DIR)/eval/results.json"
 
+# Confidence-triggered data aggregation against behaviour cloning and DAgger at equal expert labels, from
+# the first training run of $(DEMO_DIR) (run make demo first), evaluated on DEMO_SCENARIOS held-out roads.
+dagger: $(STAMP)
+	$(BIN)/caril-dagger --checkpoint $(DEMO_DIR)/train/seed_1 --dataset $(DEMO_DIR)/prepared/train \
+		--val-dataset $(DEMO_DIR)/val --output $(DEMO_DIR)/dagger --strategies $(DAGGER_STRATEGIES) \
+		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
+		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite
+
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=6000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
-		DEMO_CHECKPOINTS=first,last DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
+		DEMO_CHECKPOINTS=first,last DEMO_REGRESSION_ONLY=1 DEMO_POINTS=200 \
+		DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.02,0.05,0.1,0.2"
+	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_SCENARIOS=100 DAGGER_ROUNDS=4 DAGGER_STEPS=1000 \
+		DAGGER_STRATEGIES=bc,dagger,confidence:one_minus_max_p,confidence:entropy,confidence:disagreement,confidence:mc_std
 
 # Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.
 readme: $(STAMP)

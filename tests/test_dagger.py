@@ -13,10 +13,12 @@ import pandas as pd
 import pytest
 from lerobot.datasets import LeRobotDataset
 
+from caril_policy.dagger import cli as dagger_cli
 from caril_policy.dagger.rounds import TEST_INTERRUPT_ENV
 from caril_policy.dagger.strategies import parse_strategy
 from caril_policy.data.lerobot_io import data_files, read_columns
 from caril_policy.data.metadata import DAGGER_EXPERT_KEY, DAGGER_ROUND_KEY, DAGGER_SCORE_KEY
+from caril_policy.evaluation.readme import dagger_section
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
@@ -143,16 +145,29 @@ def test_strategies_choose_their_labels():
         (("--rounds", 0), "--rounds must be at least 1"),
         (("--eval-condition", "paper"), "unknown --eval-condition 'paper'"),
         (("--handover-rate", 1.5), "--handover-rate must be in"),
+        (("--val-dataset", "/nonexistent"), "--val-dataset: no LeRobot dataset at /nonexistent"),
     ],
 )
-def test_bad_input_is_refused_before_any_work(trained, tmp_path, extra, message):
-    result = run("caril-dagger", *dagger_args(trained, tmp_path / "out", CONFIDENCE), *extra, check=False)
-    assert result.returncode == 2 and message in result.stderr
+def test_bad_input_is_refused_before_any_work(trained, tmp_path, extra, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        dagger_cli.main([*map(str, dagger_args(trained, tmp_path / "out", CONFIDENCE)), *map(str, extra)])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
-def test_confidence_needs_a_validation_set(trained, tmp_path):
-    args = [a for a in dagger_args(trained, tmp_path / "out", CONFIDENCE) if a not in ("--val-dataset",)]
-    args.remove(trained / "val")
-    result = run("caril-dagger", *args, check=False)
-    assert result.returncode == 2 and "need --val-dataset" in result.stderr
+def test_confidence_needs_a_validation_set(trained, tmp_path, capsys):
+    args = [str(a) for a in dagger_args(trained, tmp_path / "out", CONFIDENCE)]
+    index = args.index("--val-dataset")
+    with pytest.raises(SystemExit):
+        dagger_cli.main(args[:index] + args[index + 2 :])
+    assert "need --val-dataset" in capsys.readouterr().err
+
+
+def test_the_readme_section_is_generated_from_the_run(compared, tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "dagger").symlink_to(compared)
+    text = dagger_section(tmp_path / "run", tmp_path / "docs" / "demo", tmp_path)
+    results = json.loads((compared / "results.json").read_text())
+    assert f"| bc | 1 | {results['strategies']['bc']['rounds'][1]['labels']} |" in text
+    assert "McNemar" in text and "![dagger](docs/demo/dagger.png)" in text
+    assert (tmp_path / "docs" / "demo" / "dagger.png").is_file()
