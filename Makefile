@@ -13,7 +13,7 @@ DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,mc_dropout,ensembl
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
-# make dagger: data aggregation from the demo's first training run (bc, dagger and confidence strategies).
+# make dagger: data aggregation from the demo's training runs (bc, dagger and confidence strategies).
 DAGGER_STRATEGIES ?= bc,dagger,confidence:one_minus_max_p,confidence:mc_std
 DAGGER_ROUNDS ?= 2
 DAGGER_LABELS ?= 500
@@ -91,9 +91,10 @@ demo: $(STAMP)
 	@echo "results: $(DEMO_DIR)/eval/results.json"
 
 # Confidence-triggered data aggregation against behaviour cloning and DAgger at equal expert labels, from
-# the first training run of $(DEMO_DIR) (run make demo first), evaluated on DEMO_SCENARIOS held-out roads.
+# every training run of $(DEMO_DIR) (run make demo first), evaluated on DEMO_SCENARIOS held-out roads each.
 dagger: $(STAMP)
-	$(BIN)/caril-dagger --checkpoint $(DEMO_DIR)/train/seed_1 --dataset $(DEMO_DIR)/prepared/train \
+	$(BIN)/caril-dagger $(foreach run,$(RUN_SEEDS),--checkpoint $(DEMO_DIR)/train/seed_$(run)) \
+		--dataset $(DEMO_DIR)/prepared/train \
 		--val-dataset $(DEMO_DIR)/val --output $(DEMO_DIR)/dagger --strategies $(DAGGER_STRATEGIES) \
 		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
 		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite
@@ -104,7 +105,7 @@ experiment:
 		DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.02,0.05,0.1,0.2"
-	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_SCENARIOS=100 DAGGER_ROUNDS=4 DAGGER_STEPS=1000 \
+	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=4 DAGGER_STEPS=1000 \
 		DAGGER_STRATEGIES=bc,dagger,confidence:one_minus_max_p,confidence:entropy,confidence:disagreement,confidence:mc_std
 
 # Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.

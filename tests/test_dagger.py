@@ -71,6 +71,7 @@ def test_every_strategy_labels_within_the_budget_and_is_compared_paired(compared
     for entry in results["strategies"].values():
         start, first = entry["rounds"]
         assert start["labels"] == 0 and start["departures"] == results["initial"]["departures"]
+        assert list(first["per_run"]) == ["train"]
         assert 0 < first["labels"] <= BUDGET and first["labels"] <= first["visited"]
         assert first["n"] == 2 and len(first["ci95"]) == 2
     assert results["strategies"]["bc"]["rounds"][1]["visited_expert_share"] == 1.0
@@ -82,7 +83,7 @@ def test_every_strategy_labels_within_the_budget_and_is_compared_paired(compared
 
 
 def test_the_aggregated_dataset_loads_keeps_provenance_out_of_observations_and_trained(trained, compared):
-    round_dir = compared / "confidence_one_minus_max_p" / "round_1"
+    round_dir = compared / "train" / "confidence_one_minus_max_p" / "round_1"
     dataset = LeRobotDataset("local/round_1", root=round_dir / "dataset")
     base = LeRobotDataset("local/base", root=trained / "prepared" / "train")
     record = json.loads((round_dir / "dataset" / "meta" / "caril.json").read_text())["dagger"]["rounds"][0]
@@ -114,14 +115,14 @@ def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained
     args = dagger_args(trained, output, CONFIDENCE)
     killed = run("caril-dagger", *args, env={**os.environ, TEST_INTERRUPT_ENV: f"{CONFIDENCE}:1:labels"}, check=False)
     assert killed.returncode == -9
-    round_dir = output / "confidence_one_minus_max_p" / "round_1"
+    round_dir = output / "train" / "confidence_one_minus_max_p" / "round_1"
     assert (round_dir / "labels").is_dir() and not (round_dir / "dataset").exists()
     refused = run("caril-dagger", *args, check=False)
     assert refused.returncode == 2 and "--resume" in refused.stderr
     changed = run("caril-dagger", *args, "--resume", "--labels-per-round", 5, check=False)
     assert changed.returncode == 2 and "other settings" in changed.stderr and "budget" in changed.stderr
     run("caril-dagger", *args, "--resume")
-    reference = compared / "confidence_one_minus_max_p" / "round_1" / "dataset"
+    reference = compared / "train" / "confidence_one_minus_max_p" / "round_1" / "dataset"
     for name in ("dataset", "labels"):
         got = pd.concat(pd.read_parquet(f) for f in data_files(round_dir / name))
         want = pd.concat(pd.read_parquet(f) for f in data_files(reference.parent / name))
@@ -168,6 +169,6 @@ def test_the_readme_section_is_generated_from_the_run(compared, tmp_path):
     (tmp_path / "run" / "dagger").symlink_to(compared)
     text = dagger_section(tmp_path / "run", tmp_path / "docs" / "demo", tmp_path)
     results = json.loads((compared / "results.json").read_text())
-    assert f"| bc | 1 | {results['strategies']['bc']['rounds'][1]['labels']} |" in text
+    assert f"| bc | 1 | {results['strategies']['bc']['rounds'][1]['labels']:.0f} |" in text
     assert "McNemar" in text and "![dagger](docs/demo/dagger.png)" in text
     assert (tmp_path / "docs" / "demo" / "dagger.png").is_file()

@@ -1,8 +1,8 @@
 """``caril-dagger``: confidence-triggered data aggregation against behaviour cloning and DAgger at equal
 numbers of expert labels, from one trained checkpoint, with lerobot-train doing the training.
 
-    caril-dagger --checkpoint outputs/demo/train/seed_1 --dataset outputs/demo/prepared/train \\
-        --val-dataset outputs/demo/val --output outputs/dagger
+    caril-dagger --checkpoint outputs/demo/train/seed_1 --checkpoint outputs/demo/train/seed_2 \\
+        --dataset outputs/demo/prepared/train --val-dataset outputs/demo/val --output outputs/dagger
 
 See :mod:`caril_policy.dagger.rounds` for a round's stages and the output layout and
 :mod:`caril_policy.dagger.strategies` for the strategies. Writes ``results.json``, ``report.md`` and
@@ -42,10 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint",
         required=True,
         type=Path,
-        help="the starting policy: a pretrained_model directory or a lerobot-train output_dir (its last checkpoint)",
+        action="append",
+        help="a starting policy (repeat it for several training runs of the same data): a pretrained_model "
+        "directory or a lerobot-train output_dir (its last checkpoint)",
     )
     parser.add_argument(
-        "--dataset", type=Path, default=None, help="its training split (default: dataset.root of its train_config)"
+        "--dataset",
+        type=Path,
+        default=None,
+        help="their training split (default: dataset.root of the first one's train_config)",
     )
     parser.add_argument("--val-dataset", type=Path, default=None, help="validation frames for the hand-over threshold")
     parser.add_argument("--output", required=True, type=Path, help="directory of the run")
@@ -69,14 +74,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _checkpoint(path: Path) -> Path:
+def _run(path: Path) -> tuple[str, Path]:
+    """(run name, pretrained_model directory) of a ``--checkpoint``: a lerobot-train output_dir is named by
+    its directory, a pretrained_model directory by its own name or, inside an output_dir, by that one's."""
     if (path / "checkpoints" / "last" / "pretrained_model").is_dir():
-        return path / "checkpoints" / "last" / "pretrained_model"
+        return path.resolve().name, path / "checkpoints" / "last" / "pretrained_model"
     if not (path / "config.json").is_file():
         raise UsageError(f"--checkpoint {path}: neither a pretrained_model directory nor a lerobot-train output_dir")
     if not (path / "train_config.json").is_file():
         raise UsageError(f"--checkpoint {path} has no train_config.json (lerobot-train writes one per checkpoint)")
-    return path
+    resolved = path.resolve()
+    inside = resolved.name == "pretrained_model" and resolved.parent.parent.name == "checkpoints"
+    return (resolved.parents[2].name if inside else resolved.name), path
+
+
+def _runs(paths: list[Path]) -> list[tuple[str, Path]]:
+    runs = [_run(path) for path in paths]
+    names = [name for name, _ in runs]
+    if len(set(names)) != len(names):
+        raise UsageError(f"two --checkpoint runs have the same name ({', '.join(names)}); give distinct directories")
+    return runs
 
 
 def collection_noise(meta: dict, dataset: Path) -> dict:
@@ -94,7 +111,7 @@ def _settings(args) -> tuple[Settings, dict]:
     from caril_policy.evaluation.conditions import CONDITIONS
     from caril_policy.sim import DISTRIBUTIONS
 
-    checkpoint = _checkpoint(args.checkpoint)
+    runs = _runs(args.checkpoint)
     try:
         strategies = tuple(dict.fromkeys(s.strip() for s in args.strategies.split(",") if s.strip()))
         parsed = [parse_strategy(s) for s in strategies]
@@ -124,24 +141,25 @@ def _settings(args) -> tuple[Settings, dict]:
         raise UsageError(f"unknown --eval-condition {args.eval_condition!r}; valid: {', '.join(suites)}")
     if any(s.driver == "handover" for s in parsed) and args.val_dataset is None:
         raise UsageError("the confidence strategies need --val-dataset (their hand-over threshold)")
-    dataset = args.dataset or training_dataset_root(str(checkpoint))
+    dataset = args.dataset or training_dataset_root(str(runs[0][1]))
     if dataset is None:
-        raise UsageError(f"{checkpoint}'s train_config.json names no dataset.root; pass --dataset")
+        raise UsageError(f"{runs[0][1]}'s train_config.json names no dataset.root; pass --dataset")
     for flag, root in (("--dataset", dataset), ("--val-dataset", args.val_dataset)):
         if root is not None and not (root / "meta" / "info.json").is_file():
             raise UsageError(f"{flag}: no LeRobot dataset at {root}")
-    config = CarilConfig.from_pretrained(checkpoint)
     try:
         meta = read_caril_metadata(dataset)
     except FileNotFoundError as error:
         raise UsageError(f"--dataset: {error}") from None
-    if meta["steering_range_rad"] != config.steering_range_rad:
-        raise UsageError(
-            f"--dataset {dataset} (steering range {meta['steering_range_rad']} rad) is not the data of "
-            f"{checkpoint} (trained at {config.steering_range_rad} rad)"
-        )
+    for _, checkpoint in runs:
+        trained_at = CarilConfig.from_pretrained(checkpoint).steering_range_rad
+        if meta["steering_range_rad"] != trained_at:
+            raise UsageError(
+                f"--dataset {dataset} (steering range {meta['steering_range_rad']} rad) is not the data of "
+                f"{checkpoint} (trained at {trained_at} rad)"
+            )
     settings = Settings(
-        checkpoint=str(checkpoint.resolve()),
+        runs=tuple((name, str(checkpoint.resolve())) for name, checkpoint in runs),
         dataset=str(dataset.resolve()),
         val_dataset=str(args.val_dataset.resolve()) if args.val_dataset else None,
         strategies=strategies,

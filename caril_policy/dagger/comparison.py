@@ -14,36 +14,70 @@ from matplotlib.figure import Figure
 from caril_policy.dagger.aggregated_dataset import read_round_record
 from caril_policy.dagger.rounds import Settings, round_dir
 from caril_policy.evaluation.report import ALPHA
-from caril_policy.evaluation.statistics import paired_departures
+from caril_policy.evaluation.statistics import paired_departures, t_interval, wilson_interval
 
 FIGURE = "dagger.png"
-OUTCOME_KEYS = ("departures", "n", "departure_rate", "ci95")
 
 
 def collect_results(settings: Settings, output: Path) -> dict:
-    """results.json of a finished run, from the files its rounds wrote."""
-    initial = json.loads((output / "initial_eval.json").read_text())
+    """results.json of a finished run, from the files its rounds wrote: per strategy and round, the
+    departures pooled over runs x scenarios (95% Wilson interval), each run's rate and their t interval,
+    and the labels used (mean per run); paired tests of the last round by (run, scenario)."""
+    runs = [name for name, _ in settings.runs]
+    initial = {run: json.loads((output / run / "initial_eval.json").read_text()) for run in runs}
     strategies, final = {}, {}
     for name in settings.strategies:
-        rounds, labels = [{"round": 0, "labels": 0, **{k: initial[k] for k in OUTCOME_KEYS}}], 0
+        outcomes, labels = [initial], {run: 0 for run in runs}
+        records = [None]
         for r in range(1, settings.rounds + 1):
-            here = round_dir(output, name, r)
-            record = read_round_record(here / "labels")
-            outcome = json.loads((here / "eval.json").read_text())
-            labels += record["labels"]
-            rounds.append(
-                {"round": r, "labels": labels, "labels_round": record["labels"]}
-                | {k: record[k] for k in ("visited", "visited_expert_share", "labels_expert_driving", "threshold")}
-                | {k: outcome[k] for k in OUTCOME_KEYS}
+            round_records = {run: read_round_record(round_dir(output, run, name, r) / "labels") for run in runs}
+            for run in runs:
+                labels[run] += round_records[run]["labels"]
+            records.append(round_records | {"labels_so_far": dict(labels)})
+            outcomes.append(
+                {run: json.loads((round_dir(output, run, name, r) / "eval.json").read_text()) for run in runs}
             )
-            final[name] = pd.Series(outcome["departed"], index=outcome["scenarios"])
-        strategies[name] = {"rounds": rounds}
+        strategies[name] = {"rounds": [_round_entry(r, outcomes[r], records[r]) for r in range(settings.rounds + 1)]}
+        final[name] = pd.Series(
+            [d for run in runs for d in outcomes[-1][run]["departed"]],
+            index=pd.MultiIndex.from_tuples([(run, s) for run in runs for s in outcomes[-1][run]["scenarios"]]),
+        )
     paired = {f"{a}__vs__{b}": paired_departures(final[a], final[b]) for a, b in _pairs(settings.strategies)}
     return {
         "settings": settings.to_dict(),
-        "initial": {k: initial[k] for k in OUTCOME_KEYS},
+        "n_training_runs": len(runs),
+        "initial": _pooled(initial),
         "strategies": strategies,
         "paired": paired,
+    }
+
+
+def _pooled(outcomes: dict[str, dict]) -> dict:
+    departures = sum(o["departures"] for o in outcomes.values())
+    n = sum(o["n"] for o in outcomes.values())
+    rates = {run: o["departure_rate"] for run, o in outcomes.items()}
+    return {
+        "departures": departures,
+        "n": n,
+        "departure_rate": departures / n,
+        "ci95": wilson_interval(departures, n),
+        "per_run": rates,
+        "per_run_ci95": t_interval(list(rates.values())),
+    }
+
+
+def _round_entry(round_index: int, outcomes: dict[str, dict], records: dict | None) -> dict:
+    entry = {"round": round_index, "labels": 0.0} | _pooled(outcomes)
+    if records is None:
+        return entry
+    per_run = [records[run] for run in outcomes]
+    return entry | {
+        "labels": float(np.mean(list(records["labels_so_far"].values()))),
+        "labels_round": float(np.mean([r["labels"] for r in per_run])),
+        "labels_expert_driving": float(np.mean([r["labels_expert_driving"] for r in per_run])),
+        "visited": float(np.mean([r["visited"] for r in per_run])),
+        "visited_expert_share": float(np.mean([r["visited_expert_share"] for r in per_run])),
+        "thresholds": {run: records[run]["threshold"] for run in outcomes},
     }
 
 
@@ -66,7 +100,7 @@ def plot_curves(results: dict, path: Path) -> Path:
         errors = np.abs(np.array([r["ci95"] for r in rounds]).T - y)
         ax.errorbar(x, y, yerr=errors, marker="o", capsize=3, label=name)
     settings = results["settings"]
-    ax.set_xlabel("expert labels added")
+    ax.set_xlabel("expert labels added (per training run)")
     ax.set_ylabel(f"departure rate, {settings['eval_condition']} (95% Wilson)")
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8)
@@ -78,17 +112,21 @@ def plot_curves(results: dict, path: Path) -> Path:
 
 
 def table(results: dict) -> list[str]:
-    """Departures per strategy and round with the labels used so far."""
+    """Departures per strategy and round, pooled over runs, with each run's rate and the labels used so far."""
+    runs = list(results["initial"]["per_run"])
     lines = [
-        "| strategy | round | labels | expert-driven labels | departures | rate (95% CI) |",
-        "|---|---|---|---|---|---|",
+        f"| strategy | round | labels per run | expert-driven labels | departures | rate (95% CI) | "
+        f"{' / '.join(runs)} |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, entry in results["strategies"].items():
         for r in entry["rounds"]:
             low, high = r["ci95"]
+            expert = f"{r['labels_expert_driving']:.0f}" if "labels_expert_driving" in r else ""
+            per_run = " / ".join(f"{100 * rate:.0f}%" for rate in r["per_run"].values())
             lines.append(
-                f"| {name} | {r['round']} | {r['labels']} | {r.get('labels_expert_driving', '')} | "
-                f"{r['departures']}/{r['n']} | {100 * r['departure_rate']:.0f}% ({100 * low:.0f}-{100 * high:.0f}%) |"
+                f"| {name} | {r['round']} | {r['labels']:.0f} | {expert} | {r['departures']}/{r['n']} | "
+                f"{100 * r['departure_rate']:.0f}% ({100 * low:.0f}-{100 * high:.0f}%) | {per_run} |"
             )
     return lines
 
@@ -98,9 +136,10 @@ def findings(results: dict) -> list[str]:
     settings = results["settings"]
     last = {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
     lines = [
-        f"After {settings['rounds']} round(s) of at most {settings['budget']} labels each, on the same "
-        f"{settings['eval_scenarios']} `{settings['eval_condition']}` scenarios (the starting checkpoint: "
-        f"{results['initial']['departures']}/{results['initial']['n']} departures):",
+        f"After {settings['rounds']} round(s) of at most {settings['budget']} labels each from each of "
+        f"{results['n_training_runs']} training run(s), on the same {settings['eval_scenarios']} "
+        f"`{settings['eval_condition']}` scenarios per run (the starting checkpoints: "
+        f"{results['initial']['departures']}/{results['initial']['n']} departures; pairs are (run, scenario)):",
         "",
     ]
     for key, pair in results["paired"].items():
@@ -113,8 +152,8 @@ def findings(results: dict) -> list[str]:
         else:
             verdict = f"**{b} is better**"
         lines.append(
-            f"- {a} ({last[a]['departures']}/{last[a]['n']}, {last[a]['labels']} labels) vs {b} "
-            f"({last[b]['departures']}/{last[b]['n']}, {last[b]['labels']} labels): rescued {pair['rescued']}, "
+            f"- {a} ({last[a]['departures']}/{last[a]['n']}, {last[a]['labels']:.0f} labels per run) vs {b} "
+            f"({last[b]['departures']}/{last[b]['n']}, {last[b]['labels']:.0f}): rescued {pair['rescued']}, "
             f"lost {pair['lost']}, exact McNemar p = {pair['mcnemar_p']:.3g}: {verdict} at {ALPHA}."
         )
     return lines

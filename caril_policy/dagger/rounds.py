@@ -1,17 +1,20 @@
-"""The rounds of a caril-dagger run, one strategy after the other, each stage resumable.
+"""The rounds of a caril-dagger run: for each starting checkpoint (training run), one strategy after the
+other, each stage resumable.
 
-A round ``r`` of a strategy: (1) drive ``scenarios_per_round`` new roads of the training distribution
-(the same roads for every strategy) and (2) label at most ``budget`` of the visited states with the
-expert (:mod:`caril_policy.dagger.strategies`) -> ``labels/``; (3) append them to the previous round's
-dataset -> ``dataset/``; (4) continue training the previous round's checkpoint with ``lerobot-train
---policy.path`` for ``steps`` steps -> ``train/``; (5) evaluate the new checkpoint -> ``eval.json``.
+A round ``r`` of a strategy from a run's checkpoint: (1) drive ``scenarios_per_round`` new roads of the
+training distribution (the same roads for every strategy and run) and (2) label at most ``budget`` of
+the visited states with the expert (:mod:`caril_policy.dagger.strategies`) -> ``labels/``; (3) append
+them to the previous round's dataset -> ``dataset/``; (4) continue training the previous round's
+checkpoint with ``lerobot-train --policy.path`` for ``steps`` steps -> ``train/``; (5) evaluate the new
+checkpoint -> ``eval.json``.
 Each stage's output appears (by rename) only when it is complete, so ``--resume`` reruns the first
 missing stage and everything after it; a stage's inputs are the previous stages' files, so a resumed
 run writes the same datasets as an uninterrupted one.
 
 Layout of ``output``: ``settings.json``; ``base/`` (round 0: the training split with the provenance
-columns); ``initial_eval.json`` (the starting checkpoint, shared by all strategies); and
-``<strategy>/round_<r>/{labels,dataset,train,eval.json}``.
+columns, shared by every run); and per run ``<run>/initial_eval.json`` (its starting checkpoint, shared
+by all strategies) and ``<run>/<strategy>/round_<r>/{labels,dataset,train,eval.json}``. Every run drives
+the same roads and is evaluated on the same scenarios, so outcomes pair by (run, scenario).
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ TEST_INTERRUPT_ENV = "CARIL_DAGGER_TEST_INTERRUPT"  # "<strategy>:<round>:<stage
 class Settings:
     """Everything that fixes a run's results (``settings.json``; ``--resume`` needs the same)."""
 
-    checkpoint: str  # the starting policy's pretrained_model directory
+    runs: tuple[tuple[str, str], ...]  # (name, pretrained_model directory) of each starting checkpoint
     dataset: str  # the prepared training split it was trained on
     val_dataset: str | None  # validation frames: the hand-over thresholds
     strategies: tuple[str, ...]
@@ -63,23 +66,20 @@ class Settings:
         return to_jsonable(asdict(self))
 
 
-def strategy_dir(output: Path, strategy: str) -> Path:
-    return output / strategy.replace(":", "_")
+def round_dir(output: Path, run: str, strategy: str, round_index: int) -> Path:
+    return output / run / strategy.replace(":", "_") / f"round_{round_index}"
 
 
-def round_dir(output: Path, strategy: str, round_index: int) -> Path:
-    return strategy_dir(output, strategy) / f"round_{round_index}"
-
-
-def checkpoint_of(output: Path, settings: Settings, strategy: str, round_index: int) -> str:
-    """The policy after ``round_index`` rounds of ``strategy`` (round 0: the starting checkpoint)."""
+def checkpoint_of(output: Path, run: tuple[str, str], strategy: str, round_index: int) -> str:
+    """The policy of ``run`` after ``round_index`` rounds of ``strategy`` (round 0: its starting checkpoint)."""
     if round_index == 0:
-        return settings.checkpoint
-    return str(round_dir(output, strategy, round_index) / "train" / "checkpoints" / "last" / "pretrained_model")
+        return run[1]
+    here = round_dir(output, run[0], strategy, round_index)
+    return str(here / "train" / "checkpoints" / "last" / "pretrained_model")
 
 
-def dataset_of(output: Path, strategy: str, round_index: int) -> Path:
-    return output / "base" if round_index == 0 else round_dir(output, strategy, round_index) / "dataset"
+def dataset_of(output: Path, run: str, strategy: str, round_index: int) -> Path:
+    return output / "base" if round_index == 0 else round_dir(output, run, strategy, round_index) / "dataset"
 
 
 def round_scenarios(settings: Settings, round_index: int):
@@ -100,17 +100,21 @@ def _world(loaded, settings: Settings):
 
 
 def _interrupt(strategy: str, round_index: int, stage: str) -> None:
+    """The test hook :data:`TEST_INTERRUPT_ENV` (in the first run that reaches that stage)."""
     if os.environ.get(TEST_INTERRUPT_ENV) == f"{strategy}:{round_index}:{stage}":
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _stream_seeds(scenarios) -> list[int]:
+def _stream_seeds(scenarios, run_index: int) -> list[int]:
+    """The CARIL arm's trial streams, as caril-eval draws them for training run ``run_index``."""
     from caril_policy.evaluation.experiment import stream_seed
 
-    return [stream_seed(s, EVAL_ARM, 0) for s in scenarios]
+    return [stream_seed(s, EVAL_ARM, run_index) for s in scenarios]
 
 
-def visit_and_choose(settings: Settings, strategy: Strategy, loaded, scenarios, noise: dict, round_index: int):
+def visit_and_choose(
+    settings: Settings, strategy: Strategy, loaded, scenarios, noise: dict, round_index: int, run_index: int
+):
     """Drive the round's roads as ``strategy`` says; the visited frames, the chosen ones and a summary."""
     from caril_policy.evaluation.arms import CarilArm
     from caril_policy.evaluation.handover import HandoverArm, threshold_for_rate
@@ -124,7 +128,7 @@ def visit_and_choose(settings: Settings, strategy: Strategy, loaded, scenarios, 
         if strategy.driver == "handover":
             threshold = threshold_for_rate(_validation_scores(settings, loaded)[strategy.score], settings.handover_rate)
             arm = HandoverArm(arm, strategy.score, threshold, settings.hold)
-        visits = policy_visits(arm, scenarios, world, _stream_seeds(scenarios), strategy.score)
+        visits = policy_visits(arm, scenarios, world, _stream_seeds(scenarios, run_index), strategy.score)
     chosen = strategy.select(visits, settings.budget)
     driving = np.array([v["expert_driving"] for v in visits], dtype=bool)
     record = {
@@ -157,7 +161,7 @@ def train_round(settings: Settings, previous: str, dataset: Path, output: Path, 
     shutil.rmtree(staging, ignore_errors=True)
     command = [
         str(Path(sys.executable).parent / "lerobot-train"),
-        f"--config_path={Path(settings.checkpoint) / 'train_config.json'}",
+        f"--config_path={Path(previous) / 'train_config.json'}",
         f"--policy.path={previous}",
         f"--dataset.root={dataset.resolve()}",
         f"--dataset.repo_id={repo_id}",
@@ -178,7 +182,7 @@ def train_round(settings: Settings, previous: str, dataset: Path, output: Path, 
     os.rename(staging, output)
 
 
-def evaluate(settings: Settings, checkpoint: str) -> dict:
+def evaluate(settings: Settings, checkpoint: str, run_index: int) -> dict:
     """Departures of the CARIL arm on the evaluation condition's scenarios (the same for every checkpoint)."""
     from caril_policy.evaluation.arms import CarilArm, load_policy
     from caril_policy.evaluation.conditions import CONDITIONS
@@ -190,7 +194,7 @@ def evaluate(settings: Settings, checkpoint: str) -> dict:
     condition = CONDITIONS[settings.eval_condition]
     scenarios = draw_scenarios(condition.suite, settings.eval_scenarios, settings.seed, "eval")
     world = condition.world(_world(loaded, settings))
-    trials = run_trials(CarilArm(loaded, correction=True), scenarios, world, _stream_seeds(scenarios))
+    trials = run_trials(CarilArm(loaded, correction=True), scenarios, world, _stream_seeds(scenarios, run_index))
     departed = [bool(t.off_road) for t in trials]
     return {
         "checkpoint": checkpoint,
@@ -210,45 +214,51 @@ def _write_json(path: Path, value: dict) -> None:
 
 
 def run_rounds(settings: Settings, output: Path, noise: dict, log=print) -> None:
-    """Every missing stage of every strategy's rounds (see the module docs)."""
-    from caril_policy.evaluation.arms import load_policy
-
+    """Every missing stage of every run's and strategy's rounds (see the module docs)."""
     if not (output / "base").exists():
         log("round 0: the training split with provenance columns ...")
         write_base(Path(settings.dataset), output / "base", "local/dagger_base")
-    if not (output / "initial_eval.json").exists():
-        log(f"evaluating the starting checkpoint on {settings.eval_scenarios} {settings.eval_condition} scenarios ...")
-        _write_json(output / "initial_eval.json", evaluate(settings, settings.checkpoint))
-    for name in settings.strategies:
+    for run_index, run in enumerate(settings.runs):
+        if not (output / run[0] / "initial_eval.json").exists():
+            log(f"{run[0]}: evaluating the starting checkpoint on {settings.eval_scenarios} scenarios ...")
+            _write_json(output / run[0] / "initial_eval.json", evaluate(settings, run[1], run_index))
+        for strategy in settings.strategies:
+            for r in range(1, settings.rounds + 1):
+                _run_round(settings, output, noise, (run_index, run), strategy, r, log)
+
+
+def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name: str, r: int, log) -> None:
+    """The missing stages of round ``r`` of strategy ``name`` from a run's checkpoint."""
+    from caril_policy.evaluation.arms import load_policy
+
+    run_index, run = indexed_run
+    here = round_dir(output, run[0], name, r)
+    here.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    what = f"{run[0]} {name} round {r}"
+    repo_id = f"local/dagger_{run[0]}_{name.replace(':', '_')}_round_{r}"
+    if not (here / "labels").exists():
+        scenarios = round_scenarios(settings, r)
+        loaded = load_policy(checkpoint_of(output, run, name, r - 1))
         strategy = parse_strategy(name)
-        for r in range(1, settings.rounds + 1):
-            here = round_dir(output, name, r)
-            here.mkdir(parents=True, exist_ok=True)
-            started = time.perf_counter()
-            repo_id = f"local/dagger_{name.replace(':', '_')}_round_{r}"
-            if not (here / "labels").exists():
-                scenarios = round_scenarios(settings, r)
-                loaded = load_policy(checkpoint_of(output, settings, name, r - 1))
-                visits, chosen, record = visit_and_choose(settings, strategy, loaded, scenarios, noise, r)
-                write_labels(here / "labels", f"{repo_id}_labels", output / "base", visits, chosen, scenarios, record)
-                log(
-                    f"{name} round {r}: visited {record['visited']} states on {len(scenarios)} roads "
-                    f"(expert driving {record['visited_expert_share']:.0%}), labelled {record['labels']}"
-                )
-                _interrupt(name, r, "labels")
-            if not (here / "dataset").exists():
-                record = read_round_record(here / "labels")
-                append(dataset_of(output, name, r - 1), here / "labels", here / "dataset", repo_id, record)
-                _interrupt(name, r, "dataset")
-            if not (here / "train").exists():
-                log(f"{name} round {r}: lerobot-train, {settings.steps} steps from the last checkpoint ...")
-                previous = checkpoint_of(output, settings, name, r - 1)
-                train_round(settings, previous, here / "dataset", here / "train", repo_id, settings.seed + r)
-                _interrupt(name, r, "train")
-            if not (here / "eval.json").exists():
-                result = evaluate(settings, checkpoint_of(output, settings, name, r))
-                _write_json(here / "eval.json", result)
-                log(
-                    f"{name} round {r}: {result['departures']}/{result['n']} departures "
-                    f"({time.perf_counter() - started:.0f} s)"
-                )
+        visits, chosen, record = visit_and_choose(settings, strategy, loaded, scenarios, noise, r, run_index)
+        write_labels(here / "labels", f"{repo_id}_labels", output / "base", visits, chosen, scenarios, record)
+        log(
+            f"{what}: visited {record['visited']} states on {len(scenarios)} roads "
+            f"(expert driving {record['visited_expert_share']:.0%}), labelled {record['labels']}"
+        )
+        _interrupt(name, r, "labels")
+    if not (here / "dataset").exists():
+        record = read_round_record(here / "labels")
+        append(dataset_of(output, run[0], name, r - 1), here / "labels", here / "dataset", repo_id, record)
+        _interrupt(name, r, "dataset")
+    if not (here / "train").exists():
+        log(f"{what}: lerobot-train, {settings.steps} steps from the last checkpoint ...")
+        previous = checkpoint_of(output, run, name, r - 1)
+        seed = settings.seed + 1000 * run_index + r
+        train_round(settings, previous, here / "dataset", here / "train", repo_id, seed)
+        _interrupt(name, r, "train")
+    if not (here / "eval.json").exists():
+        result = evaluate(settings, checkpoint_of(output, run, name, r), run_index)
+        _write_json(here / "eval.json", result)
+        log(f"{what}: {result['departures']}/{result['n']} departures ({time.perf_counter() - started:.0f} s)")
