@@ -78,6 +78,8 @@ def test_every_strategy_labels_within_the_budget_and_is_compared_paired(compared
     assert results["strategies"]["dagger"]["rounds"][1]["visited_expert_share"] == 0.0
     assert set(results["paired"]) == {f"{CONFIDENCE}__vs__bc", f"{CONFIDENCE}__vs__dagger", "dagger__vs__bc"}
     assert {"rescued", "lost", "mcnemar_p"} <= set(results["paired"]["dagger__vs__bc"])
+    assert set(results["against_start"]) == set(results["strategies"])
+    assert results["against_start"]["bc"]["n_pairs"] == 2
     report = (compared / "report.md").read_text()
     assert "McNemar" in report and "dagger.png" in report and (compared / "dagger.png").stat().st_size > 0
 
@@ -122,6 +124,10 @@ def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained
     changed = run("caril-dagger", *args, "--resume", "--labels-per-round", 5, check=False)
     assert changed.returncode == 2 and "other settings" in changed.stderr and "budget" in changed.stderr
     run("caril-dagger", *args, "--resume")
+    first = json.loads((output / "results.json").read_text())["timing"]
+    run("caril-dagger", *args, "--resume")  # nothing left to do: the results again, the time added
+    again = json.loads((output / "results.json").read_text())["timing"]
+    assert first["invocations"] == 1 and again["invocations"] == 2 and again["seconds"] > first["seconds"]
     reference = compared / "train" / "confidence_one_minus_max_p" / "round_1" / "dataset"
     for name in ("dataset", "labels"):
         got = pd.concat(pd.read_parquet(f) for f in data_files(round_dir / name))

@@ -202,6 +202,18 @@ def _check_output(args, settings: Settings) -> None:
             raise UsageError(f"--output {output} is not a caril-dagger output (no settings.json); not replacing it")
 
 
+def _timing(output: Path, resumed: bool, started: float) -> dict:
+    """Wall seconds of the run over all its invocations (a resumed run adds to the previous results')."""
+    previous = output / "results.json"
+    timing = {"seconds": 0.0, "invocations": 0}
+    if resumed and previous.is_file():
+        timing = json.loads(previous.read_text())["timing"]
+    return {
+        "seconds": round(timing["seconds"] + time.perf_counter() - started, 1),
+        "invocations": timing["invocations"] + 1,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     from caril_policy.caril_metadata import write_text_atomic
     from caril_policy.dagger.comparison import FIGURE, collect_results, findings, plot_curves, report
@@ -220,8 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"\ninterrupted: finished stages stay in {output}; rerun the same command with --resume", file=sys.stderr)
         return 130
-    results = collect_results(settings, output)
-    results["timing"] = {"seconds_this_invocation": round(time.perf_counter() - started, 1), "resumed": args.resume}
+    results = collect_results(settings, output) | {"timing": _timing(output, args.resume, started)}
     write_text_atomic(output / "results.json", json.dumps(to_jsonable(results), indent=2))
     plot_curves(results, output / FIGURE)
     write_text_atomic(output / "report.md", report(results, FIGURE))

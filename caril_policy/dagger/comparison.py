@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from scipy import stats
 
 from caril_policy.dagger.aggregated_dataset import read_round_record
 from caril_policy.dagger.rounds import Settings, round_dir
@@ -25,7 +26,7 @@ def collect_results(settings: Settings, output: Path) -> dict:
     and the labels used (mean per run); paired tests of the last round by (run, scenario)."""
     runs = [name for name, _ in settings.runs]
     initial = {run: json.loads((output / run / "initial_eval.json").read_text()) for run in runs}
-    strategies, final = {}, {}
+    strategies, final = {}, {"start": _departed(initial)}
     for name in settings.strategies:
         outcomes, labels = [initial], {run: 0 for run in runs}
         records = [None]
@@ -38,18 +39,23 @@ def collect_results(settings: Settings, output: Path) -> dict:
                 {run: json.loads((round_dir(output, run, name, r) / "eval.json").read_text()) for run in runs}
             )
         strategies[name] = {"rounds": [_round_entry(r, outcomes[r], records[r]) for r in range(settings.rounds + 1)]}
-        final[name] = pd.Series(
-            [d for run in runs for d in outcomes[-1][run]["departed"]],
-            index=pd.MultiIndex.from_tuples([(run, s) for run in runs for s in outcomes[-1][run]["scenarios"]]),
-        )
+        final[name] = _departed(outcomes[-1])
     paired = {f"{a}__vs__{b}": paired_departures(final[a], final[b]) for a, b in _pairs(settings.strategies)}
+    against_start = {name: paired_departures(final[name], final["start"]) for name in settings.strategies}
     return {
         "settings": settings.to_dict(),
         "n_training_runs": len(runs),
         "initial": _pooled(initial),
         "strategies": strategies,
         "paired": paired,
+        "against_start": against_start,
     }
+
+
+def _departed(outcomes: dict[str, dict]) -> pd.Series:
+    """Departures of every run's evaluation, indexed by (run, scenario)."""
+    pairs = [(run, scenario) for run, o in outcomes.items() for scenario in o["scenarios"]]
+    return pd.Series([d for o in outcomes.values() for d in o["departed"]], index=pd.MultiIndex.from_tuples(pairs))
 
 
 def _pooled(outcomes: dict[str, dict]) -> dict:
@@ -132,31 +138,55 @@ def table(results: dict) -> list[str]:
 
 
 def findings(results: dict) -> list[str]:
-    """In words: whether confidence-triggered labels beat the others at the last round, with the tests."""
-    settings = results["settings"]
+    """In words: whether confidence-triggered labels beat the others at the last round, with the tests
+    (exact McNemar on the (run, scenario) pairs; significance after a Benjamini-Hochberg correction over
+    all the pairs tested), and how the last round compares with the starting checkpoints."""
+    settings, initial = results["settings"], results["initial"]
     last = {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
-    lines = [
-        f"After {settings['rounds']} round(s) of at most {settings['budget']} labels each from each of "
-        f"{results['n_training_runs']} training run(s), on the same {settings['eval_scenarios']} "
-        f"`{settings['eval_condition']}` scenarios per run (the starting checkpoints: "
-        f"{results['initial']['departures']}/{results['initial']['n']} departures; pairs are (run, scenario)):",
-        "",
-    ]
-    for key, pair in results["paired"].items():
+    pairs = list(results["paired"].items())
+    adjusted = stats.false_discovery_control([pair["mcnemar_p"] for _, pair in pairs]) if pairs else []
+    winners = {}
+    lines = []
+    for (key, pair), p_adjusted in zip(pairs, adjusted, strict=True):
         a, b = key.split("__vs__")
-        significant = pair["mcnemar_p"] < ALPHA
-        if not significant:
+        if p_adjusted >= ALPHA:
             verdict = "no significant difference"
-        elif pair["rescued"] > pair["lost"]:
-            verdict = f"**{a} is better**"
         else:
-            verdict = f"**{b} is better**"
+            better = a if pair["rescued"] > pair["lost"] else b
+            winners.setdefault(better, []).append(b if better == a else a)
+            verdict = f"**{better} departs less**"
         lines.append(
             f"- {a} ({last[a]['departures']}/{last[a]['n']}, {last[a]['labels']:.0f} labels per run) vs {b} "
             f"({last[b]['departures']}/{last[b]['n']}, {last[b]['labels']:.0f}): rescued {pair['rescued']}, "
-            f"lost {pair['lost']}, exact McNemar p = {pair['mcnemar_p']:.3g}: {verdict} at {ALPHA}."
+            f"lost {pair['lost']}, exact McNemar p = {pair['mcnemar_p']:.3g} (adjusted {p_adjusted:.3g}): {verdict}."
         )
-    return lines
+    confidence = [name for name in last if name.startswith("confidence:")]
+    beaten = sorted({loser for name in confidence for loser in winners.get(name, [])} - set(confidence))
+    verdict = (
+        f"confidence-triggered labels ({', '.join(confidence)}) depart significantly less than {', '.join(beaten)}"
+        if beaten
+        else f"confidence-triggered labels ({', '.join(confidence)}) beat no other strategy significantly"
+    )
+    start = []
+    for name, pair in results["against_start"].items():
+        change = "fewer" if pair["rescued"] > pair["lost"] else "more"
+        significant = "significant" if pair["mcnemar_p"] < ALPHA else "not significant"
+        start.append(
+            f"{name} {last[name]['departures']}/{last[name]['n']} ({change}; McNemar p = {pair['mcnemar_p']:.3g}, "
+            f"{significant})"
+        )
+    return [
+        f"After {settings['rounds']} round(s) of at most {settings['budget']} labels each from each of "
+        f"{results['n_training_runs']} training run(s), on the same {settings['eval_scenarios']} "
+        f"`{settings['eval_condition']}` scenarios per run (pairs are (run, scenario); {len(pairs)} paired tests "
+        f"at {ALPHA} with a Benjamini-Hochberg correction): **{verdict}**."
+        if confidence
+        else f"After {settings['rounds']} round(s): no confidence strategy was run.",
+        f"The starting checkpoints departed in {initial['departures']}/{initial['n']}; after the last round, "
+        f"paired with them: {'; '.join(start)}.",
+        "",
+        *lines,
+    ]
 
 
 def report(results: dict, figure: str) -> str:
