@@ -155,8 +155,9 @@ def _validation_scores(settings: Settings, loaded) -> dict:
 
 
 def train_round(settings: Settings, previous: str, dataset: Path, output: Path, repo_id: str, seed: int) -> None:
-    """Continue training ``previous`` on ``dataset`` with lerobot-train (the starting run's settings); its
-    output goes to ``<output>.log``."""
+    """Continue training ``previous`` on ``dataset`` with lerobot-train, with the settings of its
+    ``train_config.json`` (those of the starting run) but ``steps`` and ``seed``; its output goes to
+    ``<output>.log``."""
     staging = output.with_name(output.name + ".writing")
     shutil.rmtree(staging, ignore_errors=True)
     command = [
