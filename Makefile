@@ -105,8 +105,7 @@ experiment:
 		DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.02,0.05,0.1,0.2"
-	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=4 DAGGER_STEPS=1000 \
-		DAGGER_STRATEGIES=bc,dagger,confidence:one_minus_max_p,confidence:entropy,confidence:disagreement,confidence:mc_std
+	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=3 DAGGER_STEPS=600
 
 # Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.
 readme: $(STAMP)
