@@ -242,21 +242,34 @@ def _lerobot_train_module():
     return sys.modules.get(LEROBOT_TRAIN)
 
 
+def _follow(owner, name: str, patch: str, after) -> bool:
+    """Replace ``owner.<name>`` by a wrapper that calls it, then ``after(result, *args)``; once (a wrapped
+    one is recognised) and only when :func:`patch_applies` to ``patch``. True if installed."""
+    original = getattr(owner, name)
+    if getattr(original, "_caril_patch", None) == patch:
+        return True
+    if not patch_applies(patch):
+        return False
+
+    @functools.wraps(original)
+    def followed(*args, **kwargs):
+        result = original(*args, **kwargs)
+        after(result, *args)
+        return result
+
+    followed._caril_patch = patch
+    setattr(owner, name, followed)
+    return True
+
+
 def install_lerobot_train_frame_cache() -> bool:
     """Inside ``lerobot-train``, wrap its ``make_train_eval_datasets`` so that a CARIL policy's datasets
     get a decoded-frame cache (:func:`caril_policy.frame_cache.attach_frame_cache`). True if installed."""
     module = _lerobot_train_module()
     if module is None or not hasattr(module, "make_train_eval_datasets"):
         return False
-    original = module.make_train_eval_datasets
-    if getattr(original, "_caril_frame_cache", False):
-        return True
-    if not patch_applies("frame_cache"):
-        return False
 
-    @functools.wraps(original)
-    def make_train_eval_datasets(cfg):
-        made = original(cfg)
+    def attach(made, cfg) -> None:
         from caril_policy.configuration_caril import CarilConfig
 
         if isinstance(getattr(cfg, "policy", None), CarilConfig):
@@ -265,12 +278,11 @@ def install_lerobot_train_frame_cache() -> bool:
             for dataset in made:
                 if dataset is not None:
                     attach_frame_cache(dataset)
-        return made
 
-    make_train_eval_datasets._caril_frame_cache = True
-    module.make_train_eval_datasets = make_train_eval_datasets
-    logging.getLogger(__name__).debug("lerobot-train: CARIL frame cache installed")
-    return True
+    installed = _follow(module, "make_train_eval_datasets", "frame_cache", attach)
+    if installed:
+        logging.getLogger(__name__).debug("lerobot-train: CARIL frame cache installed")
+    return installed
 
 
 # ----------------------------------------------------------------------------------------------
@@ -286,20 +298,10 @@ def install_lerobot_eval_world_check() -> bool:
     it on. True if installed."""
     from lerobot.configs.eval import EvalPipelineConfig
 
-    original = EvalPipelineConfig.__post_init__
-    if getattr(original, "_caril_world_check", False):
-        return True
-    if not patch_applies("eval_world_check"):
-        return False
-
-    @functools.wraps(original)
-    def __post_init__(self) -> None:
-        original(self)
+    def check(_, config) -> None:
         from caril_policy.sim.lerobot_env import CarilDrivingEnvConfig
 
-        if isinstance(self.env, CarilDrivingEnvConfig):
-            self.env.check_policy(self.policy)
+        if isinstance(config.env, CarilDrivingEnvConfig):
+            config.env.check_policy(config.policy)
 
-    __post_init__._caril_world_check = True
-    EvalPipelineConfig.__post_init__ = __post_init__
-    return True
+    return _follow(EvalPipelineConfig, "__post_init__", "eval_world_check", check)
