@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from matplotlib.figure import Figure
 from scipy import stats
 
 from caril_policy.dagger.aggregated_dataset import read_round_record
@@ -97,24 +96,11 @@ def _pairs(strategies: tuple[str, ...]) -> list[tuple[str, str]]:
 
 def plot_curves(results: dict, path: Path) -> Path:
     """Departure rate (95% Wilson interval) against the expert labels used, one line per strategy."""
-    fig = Figure(figsize=(5.5, 4))
-    ax = fig.subplots()
-    for name, entry in results["strategies"].items():
-        rounds = entry["rounds"]
-        x = [r["labels"] for r in rounds]
-        y = np.array([r["departure_rate"] for r in rounds])
-        errors = np.abs(np.array([r["ci95"] for r in rounds]).T - y)
-        ax.errorbar(x, y, yerr=errors, marker="o", capsize=3, label=name)
-    settings = results["settings"]
-    ax.set_xlabel("expert labels added (per training run)")
-    ax.set_ylabel(f"departure rate, {settings['eval_condition']} (95% Wilson)")
-    ax.set_ylim(0, 1)
-    ax.legend(fontsize=8)
-    ax.set_title("data aggregation at equal expert labels")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    return path
+    from caril_policy.evaluation.plots import plot_departure_curves
+
+    lines = {name: ([r["labels"] for r in e["rounds"]], e["rounds"]) for name, e in results["strategies"].items()}
+    title = f"data aggregation at equal expert labels, {results['settings']['eval_condition']}"
+    return plot_departure_curves(lines, "expert labels added (per training run)", title, path)
 
 
 def table(results: dict) -> list[str]:

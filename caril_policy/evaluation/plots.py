@@ -175,24 +175,35 @@ def plot_auroc(uncertainty: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_handover(curves: dict, condition: str, path: Path) -> Path:
-    """Departure rate (95% Wilson interval) against the share of the distance the expert drove, one
-    curve per hand-over score over its target rates; the random hand-over dashed."""
+def plot_departure_curves(
+    curves: dict[str, tuple[list[float], list[dict]]], xlabel: str, title: str, path: Path, dashed: tuple = ()
+) -> Path:
+    """Departure rate with its 95% Wilson interval (each entry's ``departure_rate`` and ``ci95``) against
+    ``x``, one line per name of ``curves`` (name -> (x, entries)); the names in ``dashed`` dashed."""
     fig = Figure(figsize=(5.5, 4))
     ax = fig.subplots()
-    for score, by_rate in curves.items():
-        entries = [by_rate[rate] for rate in sorted(by_rate, key=float)]
-        x = [e["expert_share"]["mean"] or 0.0 for e in entries]
+    for name, (x, entries) in curves.items():
         y = np.array([e["departure_rate"] for e in entries])
         errors = np.abs(np.array([e["ci95"] for e in entries]).T - y)
-        ax.errorbar(x, y, yerr=errors, marker="o", capsize=3, ls="--" if score == "random" else "-", label=score)
-    ax.set_xlabel("share of the distance the expert drove")
+        ax.errorbar(x, y, yerr=errors, marker="o", capsize=3, ls="--" if name in dashed else "-", label=name)
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("departure rate (95% Wilson interval)")
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8)
-    ax.set_title(f"hand-over trade-off, {condition}")
+    ax.set_title(title)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_handover(curves: dict, condition: str, path: Path) -> Path:
+    """Departure rate against the share of the distance the expert drove, one curve per hand-over score
+    over its target rates; the random hand-over dashed."""
+    lines = {}
+    for score, by_rate in curves.items():
+        entries = [by_rate[rate] for rate in sorted(by_rate, key=float)]
+        lines[score] = ([e["expert_share"]["mean"] or 0.0 for e in entries], entries)
+    xlabel = "share of the distance the expert drove"
+    return plot_departure_curves(lines, xlabel, f"hand-over trade-off, {condition}", path, dashed=("random",))
 
 
 def plot_confidence(trials: dict[str, Trial], tau: float, title: str, path: Path) -> Path:
