@@ -13,6 +13,7 @@ DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,mc_dropout,ensembl
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
+DEMO_WORKERS ?= 2
 # make dagger: data aggregation from the demo's training runs (bc, dagger and confidence strategies).
 DAGGER_STRATEGIES ?= bc,dagger,confidence:one_minus_max_p,confidence:mc_std
 DAGGER_ROUNDS ?= 2
@@ -28,7 +29,7 @@ REGRESSION_ONLY_EVAL = $(if $(filter 1,$(DEMO_REGRESSION_ONLY)),$(foreach run,$(
 PYTHON ?= $(shell for c in python3.13 python3.12 python3 $$(ls -d $$(pyenv root 2>/dev/null)/versions/3.1[2-9]*/bin/python 2>/dev/null); do \
 	if command -v $$c >/dev/null 2>&1 && $$c -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then echo $$c; break; fi; done)
 
-.PHONY: install system-deps demo dagger experiment readme test lint bench clean
+.PHONY: install system-deps demo dagger experiment experiment-dagger readme test lint bench clean
 
 install: $(STAMP)
 
@@ -82,7 +83,7 @@ demo: $(STAMP)
 		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
 		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) \
 		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --n-points $(DEMO_POINTS) \
-		--output $(DEMO_DIR)/eval --overwrite \
+		--workers $(DEMO_WORKERS) --output $(DEMO_DIR)/eval --overwrite \
 	&& t4=$$(date +%s) \
 	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
 		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$((t4-t3)) $$((t4-t0)) \
@@ -99,12 +100,15 @@ dagger: $(STAMP)
 		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
 		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite
 
+# The bigger experiment (5 runs, 100 scenarios per condition, every arm, the regression_only configuration).
 experiment:
-	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=6000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
-		DEMO_CHECKPOINTS=first,last DEMO_REGRESSION_ONLY=1 DEMO_POINTS=200 \
-		DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
+	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
+		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
-		--handover-rates 0.02,0.05,0.1,0.2"
+		--handover-rates 0.05,0.2"
+
+# Its data aggregation comparison, from all 5 runs of make experiment.
+experiment-dagger:
 	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=3 DAGGER_STEPS=600
 
 # Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.

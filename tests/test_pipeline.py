@@ -183,10 +183,11 @@ def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
     assert (trials.groupby(["scenario", "run", "checkpoint"])["seed"].nunique() == 1).all()
 
 
-def test_the_same_inputs_give_a_byte_identical_results_json(pipeline, tmp_path):
+def test_the_same_inputs_give_a_byte_identical_results_json_with_any_number_of_workers(pipeline, tmp_path):
     again = tmp_path / "again"
-    eval_cli.main([*eval_args(pipeline.parent, again), "--checkpoints", "first,last"])
+    eval_cli.main([*eval_args(pipeline.parent, again), "--checkpoints", "first,last", "--workers", "2"])
     assert (again / "results.json").read_bytes() == (pipeline / "results.json").read_bytes()
+    assert (again / "trials.csv").read_bytes() == (pipeline / "trials.csv").read_bytes()
 
 
 def test_report_and_figures(pipeline):
@@ -251,6 +252,7 @@ def test_a_new_arm_is_one_entry_in_the_arm_table(pipeline, tmp_path, monkeypatch
     [
         (["--trials", "0"], "--trials must be at least 1"),
         (["--scenarios", "0"], "--scenarios must be at least 1"),
+        (["--workers", "0"], "--workers must be at least 1"),
         (["--conditions", "nominal,foggy"], "unknown condition"),
         (["--arms", "caril,oracle"], "unknown arm"),
         (["--arms", "caril,caril"], "named twice"),

@@ -109,6 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--seed", type=int, default=0, help="base seed of the scenarios")
     parser.add_argument("--n-points", type=int, default=DEFAULT_POINTS, help="resampled points per curve")
     parser.add_argument("--device", default="cpu", help="torch device for the policy")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="closed-loop processes (each runs whole arm x run jobs with one torch thread; the results do not "
+        "depend on it). 2 on a 2-core machine evaluates ~1.7x faster",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/eval"), help="output directory")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
     return parser
@@ -182,6 +189,7 @@ def validate(args) -> dict:
         ("--trials", args.trials, 1),
         ("--scenarios", args.scenarios, 1),
         ("--n-points", args.n_points, 10),
+        ("--workers", args.workers, 1),
     ):
         if value < low:
             raise UsageError(f"{name} must be at least {low}, got {value}")
@@ -307,7 +315,8 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
     from tqdm import tqdm
 
     from caril_policy.evaluation.arms import ArmContext, arm_spec, load_policy
-    from caril_policy.evaluation.experiment import condition_results, run_arm
+    from caril_policy.evaluation.experiment import condition_results
+    from caril_policy.evaluation.job_pool import Job, run_jobs
     from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
     from caril_policy.evaluation.uncertainty_quality import (
         ensemble_frames,
@@ -343,29 +352,31 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
             {"ensemble_std": ensemble_frames(list(validation.values()))["ensemble_std"]} if len(loaded) > 1 else {}
         )
         validation_scores = {run: frames | ensemble for run, frames in validation.items()}
+    first = next(iter(loaded))
+    contexts = {
+        run: ArmContext(
+            policy,
+            runs=members,
+            temperature=quality["temperature"][run] if validation else None,
+            baselines={"regression_only": baselines[run]} if baselines else {},
+            mc_passes=args.mc_passes,
+            validation=validation_scores[run] if validation_scores else None,
+            hold=args.handover_hold,
+        )
+        for run, policy in loaded.items()
+    }
     jobs = [
-        (index, run, arm)
+        Job(index, run, arm, source=first if run == SHARED_RUN else run, keep=keep and run in (first, SHARED_RUN))
         for arm in protocol.arms
         for index, run in ([(len(loaded), SHARED_RUN)] if arm_spec(arm).shared else enumerate(loaded))
     ]
-    rows, steps, kept = [], [], {}
-    for index, run, arm in tqdm(jobs, desc=f"closed loop {label}", unit="arm x run"):
-        source = next(iter(loaded)) if run == SHARED_RUN else run
-        context = ArmContext(
-            loaded[source],
-            runs=members,
-            temperature=quality["temperature"][source] if validation else None,
-            baselines={"regression_only": baselines[source]} if baselines else {},
-            mc_passes=args.mc_passes,
-            validation=validation_scores[source] if validation_scores else None,
-            hold=args.handover_hold,
-        )
-        new_rows, new_steps, new_kept = run_arm(
-            (index, run), label, arm, context, protocol, output / "trials", keep and source == next(iter(loaded))
-        )
-        rows, steps, kept = rows + new_rows, steps + new_steps, kept | new_kept
+    with tqdm(total=len(jobs), desc=f"closed loop {label}", unit="arm x run") as bar:
+        results = run_jobs(jobs, contexts, protocol, label, output / "trials", args.workers, bar.update)
+    rows = [row for new_rows, _, _ in results for row in new_rows]
+    steps = [step for _, new_steps, _ in results for step in new_steps]
+    kept = {key: trials for _, _, new_kept in results for key, trials in new_kept.items()}
     frame = pd.DataFrame(rows)
-    limits = thresholds(validation) | ({SHARED_RUN: thresholds(validation)[next(iter(loaded))]} if validation else {})
+    limits = thresholds(validation) | ({SHARED_RUN: thresholds(validation)[first]} if validation else {})
     return {
         "rows": frame,
         "kept": kept,
