@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=1,
         help="closed-loop processes (each runs whole arm x run jobs with one torch thread; the results do not "
-        "depend on it). 2 on a 2-core machine evaluates ~1.7x faster",
+        "depend on it). 2 on a 2-core machine: the closed loop ~1.6x faster",
     )
     parser.add_argument("--output", type=Path, default=Path("outputs/eval"), help="output directory")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
