@@ -6,6 +6,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.colors import to_hex
 from matplotlib.figure import Figure
 from PIL import Image
 from sklearn.metrics import ConfusionMatrixDisplay
@@ -19,6 +21,8 @@ CASE_COLORS = {1: "tab:green", 2: "tab:orange", 3: "tab:gray", 4: "tab:purple"}
 def arm_colors(arms: list[str]) -> dict[str, str]:
     """A colour per arm, by its position in the experiment's list."""
     palette = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive")
+    if len(arms) > len(palette):  # matplotlib's 20 distinct colours (repeating only past 20 arms)
+        palette = tuple(to_hex(color) for color in colormaps["tab20"].colors)
     return {arm: palette[i % len(palette)] for i, arm in enumerate(arms)}
 
 
@@ -63,7 +67,7 @@ def plot_trajectories(panels: dict[str, dict[str, list[Trial]]], title: str, pat
 def plot_departures(conditions: dict[str, dict], arms: list[str], path: Path) -> Path:
     """Departure rate of every arm in every condition with its 95% Wilson interval."""
     colors = arm_colors(arms)
-    fig = Figure(figsize=(1.6 + 1.4 * len(conditions), 4))
+    fig = Figure(figsize=(4.4 + 1.4 * len(conditions) + 0.4 * len(arms) // 10, 4))
     ax = fig.subplots()
     width = 0.8 / len(arms)
     missing = {"departure_rate": np.nan, "ci95": [np.nan, np.nan]}  # an arm that did not run in a condition
@@ -76,7 +80,7 @@ def plot_departures(conditions: dict[str, dict], arms: list[str], path: Path) ->
     ax.set_xticks(np.arange(len(conditions)), list(conditions))
     ax.set_ylabel("departure rate (95% Wilson interval)")
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncols=1 + len(arms) // 12)  # beside the bars
     ax.set_title("departures per condition and arm, all training runs and scenarios")
     fig.tight_layout()
     return _save(fig, path)
