@@ -67,7 +67,8 @@ def plot_trajectories(panels: dict[str, dict[str, list[Trial]]], title: str, pat
 def plot_departures(conditions: dict[str, dict], arms: list[str], path: Path) -> Path:
     """Departure rate of every arm in every condition with its 95% Wilson interval."""
     colors = arm_colors(arms)
-    fig = Figure(figsize=(4.4 + 1.4 * len(conditions) + 0.4 * len(arms) // 10, 4))
+    legend_columns = 1 + len(arms) // 12
+    fig = Figure(figsize=(3 + 1.4 * len(conditions) + 1.5 * legend_columns, 4))
     ax = fig.subplots()
     width = 0.8 / len(arms)
     missing = {"departure_rate": np.nan, "ci95": [np.nan, np.nan]}  # an arm that did not run in a condition
@@ -80,7 +81,7 @@ def plot_departures(conditions: dict[str, dict], arms: list[str], path: Path) ->
     ax.set_xticks(np.arange(len(conditions)), list(conditions))
     ax.set_ylabel("departure rate (95% Wilson interval)")
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncols=1 + len(arms) // 12)  # beside the bars
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncols=legend_columns)  # beside the bars
     ax.set_title("departures per condition and arm, all training runs and scenarios")
     fig.tight_layout()
     return _save(fig, path)
