@@ -155,7 +155,7 @@ def findings(results: dict) -> list[str]:
     )
     start = []
     for name, pair in results["against_start"].items():
-        change = "fewer" if pair["rescued"] > pair["lost"] else "more"
+        change = "fewer" if pair["rescued"] > pair["lost"] else "more" if pair["rescued"] < pair["lost"] else "as many"
         significant = "significant" if pair["mcnemar_p"] < ALPHA else "not significant"
         start.append(
             f"{name} {last[name]['departures']}/{last[name]['n']} ({change}; McNemar p = {pair['mcnemar_p']:.3g}, "

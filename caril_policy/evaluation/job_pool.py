@@ -31,13 +31,15 @@ class Job:
 _STATE: dict = {}  # a worker's contexts, protocol, checkpoint label and logs directory
 
 
-def _init_worker(contexts: dict[str, ArmContext] | bytes, protocol: Protocol, label: str, logs_dir: Path) -> None:
-    if isinstance(contexts, bytes):  # in a pool
-        import torch
-
-        torch.set_num_threads(1)  # two workers share two cores
-        contexts = pickle.loads(contexts)
+def _init_worker(contexts: dict[str, ArmContext], protocol: Protocol, label: str, logs_dir: Path) -> None:
     _STATE.update(contexts=contexts, protocol=protocol, label=label, logs_dir=logs_dir)
+
+
+def _init_pool_worker(pickled_contexts: bytes, protocol: Protocol, label: str, logs_dir: Path) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the workers share the cores
+    _init_worker(pickle.loads(pickled_contexts), protocol, label, logs_dir)
 
 
 def _run_job(job: Job):
@@ -73,7 +75,7 @@ def run_jobs(
     executor = ProcessPoolExecutor(
         workers,
         mp_context=multiprocessing.get_context("spawn"),
-        initializer=_init_worker,
+        initializer=_init_pool_worker,
         # Plain pickle: multiprocessing's own would share every tensor through a file descriptor.
         initargs=(pickle.dumps(contexts), protocol, label, logs_dir),
     )
