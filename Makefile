@@ -9,7 +9,7 @@ DEMO_STEPS ?= 1500
 DEMO_RUNS ?= 3
 DEMO_SCENARIOS ?= 30
 DEMO_CHECKPOINTS ?= last
-DEMO_ARMS ?= caril,caril_expected,regression,caril_calibrated,mc_dropout,ensemble
+DEMO_ARMS ?= caril,regression,classification_only,caril_expected,caril_calibrated,mc_dropout,ensemble
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
@@ -103,7 +103,7 @@ dagger: $(STAMP)
 # The bigger experiment (5 runs, 100 scenarios per condition, every arm, the regression_only configuration).
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
-		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),classification_only,regression_only \
+		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.05,0.2"
 

@@ -318,6 +318,7 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
     from caril_policy.evaluation.experiment import condition_results
     from caril_policy.evaluation.job_pool import Job, run_jobs
     from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
+    from caril_policy.evaluation.statistics import adjust_pairs
     from caril_policy.evaluation.uncertainty_quality import (
         ensemble_frames,
         failure_prediction,
@@ -388,10 +389,12 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
             "uncertainty": quality["uncertainty"],
             "temperature": quality["temperature"],
             "failure_prediction": failure_prediction(pd.concat(steps, ignore_index=True), limits),
-            "conditions": {
-                c.name: condition_results(frame[frame["condition"] == c.name], protocol.arms, c)
-                for c in protocol.conditions
-            },
+            "conditions": adjust_pairs(
+                {
+                    c.name: condition_results(frame[frame["condition"] == c.name], protocol.arms, c)
+                    for c in protocol.conditions
+                }
+            ),
         },
     }
 

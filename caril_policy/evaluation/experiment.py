@@ -199,7 +199,8 @@ def arm_statistics(trials: pd.DataFrame) -> dict:
 
 def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
     """Arm ``a`` against arm ``b`` on the same (run, scenario) pairs: rescued / lost departures with
-    McNemar's p, and the paired Fréchet difference (a - b) with its bootstrap interval.
+    McNemar's p, and the paired differences (a - b) in departure rate and Fréchet with their two-level
+    bootstrap intervals (runs, then scenarios).
 
     When one arm is shared by all runs (driven once, e.g. the ensemble), the pairs are the scenarios:
     each arm's departures and Fréchet are averaged over its runs per scenario, ``rescued`` / ``lost``
@@ -212,7 +213,7 @@ def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
             int((right["departure"] > left["departure"]).sum()),
             int((left["departure"] > right["departure"]).sum()),
         )
-        difference = (left["frechet"] - right["frechet"]).rename("difference").reset_index().assign(run="all")
+        difference = (left - right).reset_index().assign(run="all")
         outcome = {
             "unit": "scenario",
             "n_pairs": len(left),
@@ -221,12 +222,21 @@ def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
             "ties": len(left) - rescued - lost,
             "mcnemar_p": exact_mcnemar(rescued, lost),
         }
-        return outcome | {"frechet_difference": hierarchical_bootstrap(difference, "difference")}
+        return outcome | _differences(difference)
     index = ["run", "scenario"]
     left, right = left.set_index(index).sort_index(), right.set_index(index).sort_index()
     outcome = {"unit": "run x scenario"} | paired_departures(left["departure"], right["departure"].reindex(left.index))
-    difference = (left["frechet"] - right["frechet"].reindex(left.index)).rename("difference").reset_index()
-    return outcome | {"frechet_difference": hierarchical_bootstrap(difference, "difference")}
+    columns = ["departure", "frechet"]
+    difference = (left[columns].astype(float) - right[columns].astype(float).reindex(left.index)).reset_index()
+    return outcome | _differences(difference)
+
+
+def _differences(difference: pd.DataFrame) -> dict:
+    """The paired Fréchet and departure-rate differences (columns of ``difference``) with intervals."""
+    return {
+        "frechet_difference": hierarchical_bootstrap(difference, "frechet"),
+        "departure_difference": hierarchical_bootstrap(difference, "departure"),
+    }
 
 
 def per_run(trials: pd.DataFrame) -> dict:

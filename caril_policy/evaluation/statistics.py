@@ -8,7 +8,11 @@
 * Paired departures of two arms on the same (run, scenario) pairs: exact McNemar test, i.e. a
   two-sided binomial test of the discordant pairs (``scipy.stats.binomtest``). Pairs within one
   training run share a model, so the test treats them as independent; the per-run table shows the
-  spread between runs.
+  spread between runs, and the paired difference in departure rate gets the two-level bootstrap
+  interval, which does not.
+* Multiplicity: the primary comparisons (named in :data:`PRIMARY_PAIRS` before any run) are one
+  family with Holm's correction, every other pair a second family with Benjamini-Hochberg's
+  (``statsmodels.stats.multitest.multipletests``).
 """
 
 import math
@@ -17,10 +21,15 @@ import warnings
 import numpy as np
 import pandas as pd
 from scipy import stats
+from statsmodels.stats.multitest import multipletests
 
 CONFIDENCE = 0.95
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20260101
+# The comparisons the experiment is for, named before it runs: the correction against the regression it
+# corrects (paper), and against the classification head alone. Every other pair is secondary.
+PRIMARY_PAIRS = (("caril", "regression"), ("caril", "classification_only"))
+FAMILIES = {"primary": "holm", "secondary": "fdr_bh"}
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = CONFIDENCE) -> list[float] | None:
@@ -96,3 +105,27 @@ def t_interval(values: list[float], confidence: float = CONFIDENCE) -> list[floa
         return [float(values.mean())] * 2
     low, high = stats.t.interval(confidence, len(values) - 1, loc=values.mean(), scale=stats.sem(values))
     return [float(low), float(high)]
+
+
+def family(a: str, b: str) -> str:
+    """``primary`` for a pair named in :data:`PRIMARY_PAIRS` (either order), else ``secondary``."""
+    return "primary" if (a, b) in PRIMARY_PAIRS or (b, a) in PRIMARY_PAIRS else "secondary"
+
+
+def adjust_pairs(conditions: dict) -> dict:
+    """Add ``family`` and ``p_adjusted`` to every ``a__vs__b`` pair of every condition: Holm over the
+    primary family, Benjamini-Hochberg over the secondary one (each over all conditions together). A pair
+    without discordant outcomes is no test (p = 1 whatever the data): it stays out of its family."""
+    members = {name: [] for name in FAMILIES}
+    for condition in conditions.values():
+        for key, pair in condition["paired"].items():
+            if "__vs__" in key:
+                pair["family"], pair["p_adjusted"] = family(*key.split("__vs__")), 1.0
+                if pair["rescued"] + pair["lost"]:
+                    members[pair["family"]].append(pair)
+    for name, group in members.items():
+        if group:
+            adjusted = multipletests([pair["mcnemar_p"] for pair in group], method=FAMILIES[name])[1]
+            for pair, p in zip(group, adjusted, strict=True):
+                pair["p_adjusted"] = float(p)
+    return conditions
