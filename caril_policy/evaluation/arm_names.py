@@ -27,3 +27,12 @@ HANDOVER_SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std", "ense
 
 def handover_name(score: str, rate: float) -> str:
     return f"{HANDOVER}:{score}:{rate:g}"
+
+
+def is_handover(arm: str) -> bool:
+    return arm.startswith(HANDOVER + ":")
+
+
+def driving_arms(arms) -> list[str]:
+    """The arms that drive on their own (hand-over arms share the drive with the expert: own tables)."""
+    return [arm for arm in arms if not is_handover(arm)]

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from caril_policy.evaluation.arms import HANDOVER
+from caril_policy.evaluation.arm_names import driving_arms
 from caril_policy.evaluation.experiment import Protocol
 from caril_policy.evaluation.plots import (
     plot_auroc,
@@ -24,12 +24,12 @@ TRAJECTORY_PANELS = 3  # roads per condition in the trajectory figure
 def write_figures(
     results: dict, trials: dict[tuple[str, str], list[Trial]], protocol: Protocol, tau: float, directory: Path
 ) -> dict[str, Path]:
-    """Departures with intervals, the scenario grid, the confusion matrix, reliability, risk-coverage and
-    AUROC of the uncertainty scores, and per condition the
+    """Departures with intervals (hand-over arms have their own figure), the scenario grid, the confusion
+    matrix, reliability, risk-coverage and AUROC of the uncertainty scores, and per condition the
     trajectories on its first roads (every arm), confidence along the first arm's trials and a GIF."""
     final = results["setup"]["final_checkpoint"]
     figures = {
-        "departures": plot_departures(results["conditions"], list(protocol.arms), directory / "departures.png"),
+        "departures": plot_departures(results["conditions"], driving_arms(protocol.arms), directory / "departures.png"),
         "scenarios": plot_scenario_grid(
             {c.suite: protocol.condition_scenarios(c) for c in protocol.conditions}, directory / "scenarios.png"
         ),
@@ -46,7 +46,7 @@ def write_figures(
     first_arm = protocol.arms[0]
     for condition in protocol.conditions:
         panels: dict[str, dict[str, list[Trial]]] = {}
-        for arm in (a for a in protocol.arms if (condition.name, a) in trials and not a.startswith(HANDOVER + ":")):
+        for arm in (a for a in driving_arms(protocol.arms) if (condition.name, a) in trials):
             for trial in trials[(condition.name, arm)]:
                 name = trial.scenario.route.name
                 if name in panels or len(panels) < TRAJECTORY_PANELS:
