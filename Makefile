@@ -111,10 +111,11 @@ experiment:
 experiment-dagger:
 	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=3 DAGGER_STEPS=600
 
-# Regenerate the README's results sections (and docs/ figures) from the demo's and the experiment's outputs.
+# Regenerate the README's headline results and docs/results/ from the demo's and the experiment's outputs
+# (copied into their committed records docs/results/<run>/), or from those records alone.
 readme: $(STAMP)
 	$(BIN)/python -m caril_policy.evaluation.readme --readme README.md \
-		--run demo=outputs/demo $(if $(wildcard outputs/experiment/eval/results.json),--run experiment=outputs/experiment)
+		$(foreach run,demo experiment,$(if $(wildcard outputs/$(run)/eval/results.json),--run $(run)=outputs/$(run)))
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -18,7 +18,7 @@ from caril_policy.dagger.rounds import TEST_INTERRUPT_ENV
 from caril_policy.dagger.strategies import parse_strategy
 from caril_policy.data.lerobot_io import data_files, read_columns
 from caril_policy.data.metadata import DAGGER_EXPERT_KEY, DAGGER_ROUND_KEY, DAGGER_SCORE_KEY
-from caril_policy.evaluation.readme import dagger_section
+from caril_policy.evaluation.readme import dagger_page, store_records
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
@@ -170,11 +170,15 @@ def test_confidence_needs_a_validation_set(trained, tmp_path, capsys):
     assert "need --val-dataset" in capsys.readouterr().err
 
 
-def test_the_readme_section_is_generated_from_the_run(compared, tmp_path):
-    (tmp_path / "run").mkdir()
-    (tmp_path / "run" / "dagger").symlink_to(compared)
-    text = dagger_section(tmp_path / "run", tmp_path / "docs" / "demo", tmp_path)
+def test_the_results_page_is_generated_from_the_run(compared, tmp_path):
+    run = tmp_path / "run"
+    (run / "eval" / "figures").mkdir(parents=True)
+    (run / "eval" / "results.json").write_text("{}")
+    (run / "dagger").symlink_to(compared)
+    results_dir = tmp_path / "docs" / "results"
+    store_records("demo", run, results_dir)
+    text = dagger_page(results_dir / "dagger")
     results = json.loads((compared / "results.json").read_text())
     assert f"| bc | 1 | {results['strategies']['bc']['rounds'][1]['labels']:.0f} |" in text
-    assert "McNemar" in text and "![dagger](docs/demo/dagger.png)" in text
-    assert (tmp_path / "docs" / "demo" / "dagger.png").is_file()
+    assert "McNemar" in text and "![dagger](dagger/dagger.png)" in text
+    assert (results_dir / "dagger" / "dagger.png").is_file()

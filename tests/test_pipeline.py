@@ -17,7 +17,7 @@ from caril_policy import cli_support
 from caril_policy.data import prepare
 from caril_policy.evaluation import cli as eval_cli
 from caril_policy.evaluation.arms import ARMS, ArmSpec
-from caril_policy.evaluation.readme import update_readme
+from caril_policy.evaluation import readme as readme_cli
 from caril_policy.evaluation.rollout import STEP_COLUMNS
 
 BIN = Path(sys.executable).parent
@@ -192,10 +192,9 @@ def test_the_same_inputs_give_a_byte_identical_results_json_with_any_number_of_w
 
 def test_report_and_figures(pipeline):
     report = (pipeline / "report.md").read_text()
-    for heading in ("What the numbers say", "Departures per condition", "Paired comparisons", "Per training run",
-                    "Table III", "Tables IV-VI", "Scenarios"):  # fmt: skip
+    for heading in ("Departures per condition", "Paired comparisons", "Per training run", "Table III",
+                    "Tables IV-VI", "Scenarios"):  # fmt: skip
         assert heading in report
-    assert "significant at 0.05" in report or "nothing to test" in report
     figures = pipeline / "figures"
     expected = ["confusion_matrix.png", "departures.png", "scenarios.png", "reliability.png", "risk_coverage.png"]
     expected += ["auroc.png"] + [f"{kind}_{c}.png" for c in CONDITIONS for kind in ("trajectories", "confidence")]
@@ -205,19 +204,37 @@ def test_report_and_figures(pipeline):
     assert len(list(figures.glob("camera_*.gif"))) == len(CONDITIONS)
 
 
-def test_readme_sections_are_generated_from_a_run(pipeline, tmp_path):
+def test_the_report_starts_with_its_answer(pipeline):
+    """The first screen names the primary comparison and its verdict, and the rule behind "significant"."""
+    results = json.loads((pipeline / "results.json").read_text())
+    head = "\n".join((pipeline / "report.md").read_text().splitlines()[:15])
+    assert "**caril vs regression** (primary)" in head and "*Significant* means" in head
+    assert "Departure rates, " in head
+    pair = results["conditions"]["nominal"]["paired"]["caril__vs__regression"]
+    assert pair["family"] == "primary" and 0 <= pair["mcnemar_p"] <= pair["p_adjusted"] <= 1
+    assert set(pair["departure_difference"]) == {"mean", "ci95"}
+    assert results["conditions"]["nominal"]["paired"]["caril__vs__caril_expected"]["family"] == "secondary"
+
+
+def test_readme_and_results_pages_are_generated_from_a_run(pipeline, tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text("intro\n<!-- results:demo:begin -->\nold numbers\n<!-- results:demo:end -->\nrest\n")
+    readme.write_text("intro\n<!-- results:headline:begin -->\nold numbers\n<!-- results:headline:end -->\nrest\n")
     (pipeline.parent / "timing.json").write_text('{"install": 200, "collect": 30, "prepare": 20, "train": 400, '
                                                  '"evaluate": 300, "total": 750}')  # fmt: skip
-    update_readme(readme, {"demo": pipeline.parent})
+    readme_cli.main(["--readme", str(readme), "--run", f"demo={pipeline.parent}"])
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("rest\n") and "old numbers" not in text
-    assert "| nominal | 3 × 2 |" in text and "caril vs regression" in text and "12.5 min" in text
-    for link in ("docs/demo/departures.png", "docs/demo/scenarios.png"):
-        assert link in text and (tmp_path / link).stat().st_size > 10_000
-    with pytest.raises(SystemExit, match="no <!-- results:experiment:begin -->"):
-        update_readme(readme, {"experiment": pipeline.parent})
+    assert "| nominal | " in text and "**caril vs regression** (primary)" in text and "12.5 min" in text
+    link = "docs/results/demo/departures.png"
+    assert link in text and (tmp_path / link).stat().st_size > 10_000
+    page = (tmp_path / "docs" / "results" / "demo.md").read_text()
+    assert "## Paired comparisons" in page and "(demo/trajectories_nominal.png)" in page
+    assert (tmp_path / "docs" / "results" / "demo" / "results.json").read_bytes() == (
+        pipeline / "results.json"
+    ).read_bytes()
+    readme.write_text("no markers\n")
+    with pytest.raises(SystemExit, match="no <!-- results:headline:begin -->"):
+        readme_cli.main(["--readme", str(readme)])
 
 
 class SteerLeft:

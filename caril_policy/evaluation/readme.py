@@ -1,93 +1,174 @@
-"""Regenerate the README's results sections from caril-eval outputs, never typing a number by hand.
+"""Generate the README's headline results and the results pages under docs/results/, never typing a number.
 
-    python -m caril_policy.evaluation.readme --readme README.md --run demo=outputs/demo
+    python -m caril_policy.evaluation.readme --run demo=outputs/demo [--run experiment=outputs/experiment]
+    python -m caril_policy.evaluation.readme            # again from the committed records only
 
-For each ``--run NAME=DIR`` (a ``make demo`` directory: ``eval/results.json`` and ``timing.json``),
-the text between ``<!-- results:NAME:begin -->`` and ``<!-- results:NAME:end -->`` is replaced by
-tables and findings generated from the results, and the figures it shows are copied to ``docs/NAME/``.
-Where ``DIR/dagger/results.json`` exists (``make dagger``), the section ``NAME-dagger`` gets the data
-aggregation comparison.
+``--run NAME=DIR`` (a ``make demo`` / ``make experiment`` directory) first copies what the run wrote into
+the committed record ``docs/results/NAME/`` (``eval/results.json``, ``timing.json``, the figures) and,
+where ``make dagger`` ran, ``dagger/results.json`` with its figure into the record named after its make
+target (``dagger`` for the demo, ``NAME-dagger`` otherwise). Everything is then written from the records:
+a page ``docs/results/RECORD.md`` per record (full tables, every figure) and the README's block between
+``<!-- results:headline:begin -->`` and ``<!-- results:headline:end -->`` from the demo's record. A page
+without a record is left as it is; ``tests/test_readme.py`` checks that the committed README and pages
+equal what the records give.
 """
 
 import argparse
 import json
-import re
 import shutil
 import sys
 from pathlib import Path
 
+from caril_policy.dagger.comparison import FIGURE as DAGGER_FIGURE
+from caril_policy.dagger.comparison import findings as dagger_findings
+from caril_policy.dagger.comparison import table as dagger_table
+from caril_policy.evaluation.arm_names import driving_arms
 from caril_policy.evaluation.report import (
     calibration_table,
     departures_table,
-    findings,
     handover_findings,
     handover_table,
     paired_table,
+    rate_cell,
     runs_table,
     spread_line,
+    summary,
     uncertainty_findings,
 )
+from caril_policy.evaluation.statistics import PRIMARY_PAIRS
 
-FIGURES = ("departures.png", "scenarios.png", "auroc.png", "reliability.png")
+RESULTS = Path("docs") / "results"
+HEADLINE = "headline"  # the README block
+HEADLINE_RUN = "demo"  # the run whose record the README's headline shows
+HEADLINE_FIGURES = ("departures.png",)
 
 
 def _marker(name: str, end: str) -> str:
     return f"<!-- results:{name}:{end} -->"
 
 
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min"
+
+
 def _timing(timing: dict | None) -> str:
     if not timing:
         return ""
-    minutes = lambda s: f"{s / 60:.1f} min"  # noqa: E731
-    stages = ", ".join(f"{stage} {minutes(timing[stage])}" for stage in ("collect", "prepare", "train", "evaluate"))
-    install = f" after an install of {minutes(timing['install'])}" if timing.get("install") else ""
-    return f"Wall time on this machine: **{minutes(timing['total'])}**{install} ({stages})."
+    stages = ", ".join(f"{stage} {_minutes(timing[stage])}" for stage in ("collect", "prepare", "train", "evaluate"))
+    install = f" after an install of {_minutes(timing['install'])}" if timing.get("install") else ""
+    return f"Wall time on this machine (2 cores): **{_minutes(timing['total'])}**{install} ({stages})."
 
 
-def _worst_condition(conditions: dict) -> str:
-    """The condition with the most departures over all arms (its figures are shown)."""
-    return max(conditions, key=lambda c: sum(conditions[c]["arms"][a]["departures"] for a in conditions[c]["arms"]))
+def _load(record: Path, name: str) -> dict | None:
+    path = record / name
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
-def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
-    results = json.loads((run_dir / "eval" / "results.json").read_text())
-    timing_path = run_dir / "timing.json"
-    timing = json.loads(timing_path.read_text()) if timing_path.is_file() else None
-    setup, arms, conditions = results["setup"], list(results["arms"]), results["conditions"]
-    worst = _worst_condition(conditions)
-    shown = [*FIGURES, f"trajectories_{worst}.png", f"confidence_{worst}.png"]
-    if results["handover"]:
-        shown.append("handover.png")
-    docs.mkdir(parents=True, exist_ok=True)
-    for figure in shown:
-        shutil.copyfile(run_dir / "eval" / "figures" / figure, docs / figure)
-    links = [
-        f"![{figure.removesuffix('.png')}]({(docs / figure).relative_to(readme_dir).as_posix()})" for figure in shown
-    ]
+def dagger_record(name: str) -> str:
+    """The record (and make target) of a run's data aggregation: ``dagger`` for the demo."""
+    return "dagger" if name == HEADLINE_RUN else f"{name}-dagger"
+
+
+def _store(files: list[Path], record: Path) -> None:
+    shutil.rmtree(record, ignore_errors=True)
+    record.mkdir(parents=True)
+    for path in files:
+        shutil.copyfile(path, record / path.name)
+
+
+def store_records(name: str, run_dir: Path, results: Path) -> None:
+    """Copy a run's results, timing and figures (and its data aggregation's) into the committed records."""
+    timing = [run_dir / "timing.json"] if (run_dir / "timing.json").is_file() else []
+    figures = sorted((run_dir / "eval" / "figures").glob("*.png"))
+    _store([run_dir / "eval" / "results.json", *timing, *figures], results / name)
+    if (run_dir / "dagger" / "results.json").is_file():
+        _store([run_dir / "dagger" / "results.json", run_dir / "dagger" / DAGGER_FIGURE], results / dagger_record(name))
+
+
+def _setup_line(name: str, results: dict, timing: dict | None) -> str:
+    setup = results["setup"]
+    return (
+        f"Generated by `make readme` from the `{name}` run ({setup['n_training_runs']} training runs, checkpoint "
+        f"`{setup['final_checkpoint']}`, {setup['scenarios_per_condition']} scenarios per condition). "
+        f"{_timing(timing)}"
+    )
+
+
+def key_arms(results: dict) -> list[str]:
+    """The arms of the primary comparisons that ran, in their order."""
+    named = dict.fromkeys(arm for pair in PRIMARY_PAIRS for arm in pair)
+    return [arm for arm in named if arm in results["arms"]]
+
+
+def headline(record: Path, readme_dir: Path) -> str:
+    """The README's results: the key arms' departure rates per condition, the summary, one figure, links."""
+    results, timing = _load(record, "results.json"), _load(record, "timing.json")
+    arms, conditions = key_arms(results), results["conditions"]
+    page = (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
     lines = [
-        f"Generated by `make readme` from `{run_dir}` ({setup['n_training_runs']} training runs, checkpoint "
-        f"`{setup['final_checkpoint']}`, {setup['scenarios_per_condition']} scenarios per condition, arms "
-        f"{', '.join(arms)}). {_timing(timing)}",
+        _setup_line(record.name, results, timing),
+        "",
+        "Departures (count, rate and 95% Wilson interval over runs x scenarios) of the arms the primary "
+        "comparisons name:",
+        "",
+        "| condition | " + " | ".join(arms) + " |",
+        "|---|" + "---|" * len(arms),
+        *(
+            f"| {name} | " + " | ".join(rate_cell(c["arms"][arm]) if arm in c["arms"] else "–" for arm in arms) + " |"
+            for name, c in conditions.items()
+        ),
+        "",
+        *summary(results),
+        "",
+        *(f"![{f.removesuffix('.png')}]({(record / f).relative_to(readme_dir).as_posix()})" for f in HEADLINE_FIGURES),
+        "",
+        f"Every arm, pair, run and figure: [{page}]({page}).",
+    ]
+    return "\n".join(lines)
+
+
+def results_page(record: Path) -> str:
+    """``docs/results/NAME.md``: the run's full tables and every figure of its record."""
+    results, timing = _load(record, "results.json"), _load(record, "timing.json")
+    setup, conditions = results["setup"], results["conditions"]
+    driving = driving_arms(results["arms"])
+    figure = lambda name: f"![{name.removesuffix('.png')}]({record.name}/{name})"  # noqa: E731
+    lines = [
+        f"# Results: `make {record.name}`",
+        "",
+        _setup_line(record.name, results, timing),
+        "",
+        *summary(results),
+        "",
+        "Arms: " + "; ".join(f"**{n}**: {d}" for n, d in results["arms"].items()) + ".",
+        "",
+        "Conditions: " + "; ".join(f"**{n}**: {d}" for n, d in setup["conditions"].items()) + ".",
+        "",
+        "## Departures",
+        "",
+        "Count, rate and 95% Wilson interval over runs x scenarios:",
+        "",
+        *departures_table(conditions, driving),
+        "",
+        figure("departures.png"),
+        "",
+        "## Paired comparisons",
+        "",
+        "Same (run, scenario) pairs; exact McNemar p, adjusted within its family (primary: Holm, secondary: "
+        "Benjamini-Hochberg); differences a − b with two-level bootstrap intervals (runs, then scenarios).",
+        "",
+        *paired_table(conditions),
+        "",
+        "## Per training run",
+        "",
+        *runs_table(conditions, driving),
+        "",
+        "## Is the confidence any good?",
         "",
         spread_line(results["classification_spread"]),
         "",
-        "Departures (count, rate and 95% Wilson interval over runs x scenarios):",
-        "",
-        *departures_table(conditions, arms),
-        "",
-        f"Paired comparisons of `{arms[0]}` with the other arms (same run and scenario; exact McNemar test on the "
-        "discordant departures; every pair is in the report):",
-        "",
-        *paired_table(conditions, arms[0]),
-        "",
-        *findings(conditions, arms[0]),
-        "",
-        "Per training run:",
-        "",
-        *runs_table(conditions, arms),
-        "",
-        "Is the confidence any good? Error detection (AUROC of flagging a regression error above one bin, "
-        "interval over runs) and calibration before / after temperature scaling:",
+        "Error detection (AUROC of flagging a regression error above one bin, interval over runs) and calibration "
+        "before / after temperature scaling:",
         "",
         *uncertainty_findings(results["uncertainty"]),
         "",
@@ -97,85 +178,86 @@ def section(name: str, run_dir: Path, docs: Path, readme_dir: Path) -> str:
     condition = setup.get("handover_condition")
     if condition:
         lines += [
-            f"Hand-over to the expert in `{condition}`:",
+            f"## Hand-over to the expert in `{condition}`",
             "",
             *handover_findings(condition, results["handover"], conditions[condition]["paired"]),
             "",
             *handover_table(results["handover"]),
             "",
+            *paired_table({condition: conditions[condition]}, handover=True),
+            "",
         ]
-    lines += links
     if len(setup["checkpoints"]) > 1:
         early = results["checkpoints"][setup["checkpoints"][0]]["conditions"]
-        lines += [
-            "",
-            f"The early checkpoint `{setup['checkpoints'][0]}`, departures:",
-            "",
-            *departures_table(early, arms),
-            "",
-            *findings(early, arms[0]),
-        ]
+        lines += [f"## The early checkpoint `{setup['checkpoints'][0]}`", "", *departures_table(early, driving), ""]
+    lines += ["## Figures", ""]
+    for name in sorted(p.name for p in record.glob("*.png")):
+        lines += [figure(name), ""]
     return "\n".join(lines)
 
 
-def dagger_section(run_dir: Path, docs: Path, readme_dir: Path) -> str:
-    """The data aggregation comparison of ``run_dir/dagger`` (``make dagger``), its figure copied to ``docs``."""
-    from caril_policy.dagger.comparison import FIGURE, findings, table
-
-    results = json.loads((run_dir / "dagger" / "results.json").read_text())
+def dagger_page(record: Path) -> str:
+    """``docs/results/dagger.md``: the data aggregation comparison of the record's ``make dagger`` run."""
+    results = _load(record, "results.json")
     settings, timing = results["settings"], results["timing"]
-    docs.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run_dir / "dagger" / FIGURE, docs / FIGURE)
     invocations = f" over {timing['invocations']} invocations (resumed)" if timing["invocations"] > 1 else ""
     return "\n".join(
         [
-            f"Generated by `make readme` from `{run_dir / 'dagger'}`: strategies {', '.join(settings['strategies'])}, "
-            f"{settings['rounds']} rounds of {settings['scenarios_per_round']} new roads, at most {settings['budget']} "
-            f"labels and {settings['steps']} training steps each, from each of {results['n_training_runs']} "
-            "training runs. Wall time on this machine: "
-            f"**{timing['seconds'] / 60:.1f} min**{invocations}.",
+            f"# Results: `make {record.name}`",
             "",
-            *findings(results),
+            f"Generated by `make readme`: strategies {', '.join(settings['strategies'])}, {settings['rounds']} rounds "
+            f"of {settings['scenarios_per_round']} new roads, at most {settings['budget']} labels and "
+            f"{settings['steps']} training steps each, from each of {results['n_training_runs']} training runs. "
+            f"Wall time on this machine: **{_minutes(timing['seconds'])}**{invocations}.",
             "",
-            *table(results),
+            *dagger_findings(results),
             "",
-            f"![dagger]({(docs / FIGURE).relative_to(readme_dir).as_posix()})",
+            *dagger_table(results),
+            "",
+            f"![dagger]({record.name}/{DAGGER_FIGURE})",
+            "",
         ]
     )
 
 
-def _replace(text: str, readme: Path, name: str, body: str) -> str:
+def replace_block(text: str, name: str, body: str, where: Path) -> str:
     begin, end = _marker(name, "begin"), _marker(name, "end")
-    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.DOTALL)
-    if not pattern.search(text):
-        raise SystemExit(f"error: {readme} has no {begin} ... {end} markers")
-    replacement = f"{begin}\n{body}\n{end}"
-    return pattern.sub(lambda _: replacement, text)
+    if begin not in text or end not in text:
+        raise SystemExit(f"error: {where} has no {begin} ... {end} markers")
+    head, rest = text.split(begin, 1)
+    return f"{head}{begin}\n{body}\n{end}{rest.split(end, 1)[1]}"
 
 
-def update_readme(readme: Path, runs: dict[str, Path]) -> None:
-    text = readme.read_text()
-    for name, run_dir in runs.items():
-        docs = readme.parent / "docs" / name
-        text = _replace(text, readme, name, section(name, run_dir, docs, readme.parent))
-        if (run_dir / "dagger" / "results.json").is_file():
-            text = _replace(text, readme, f"{name}-dagger", dagger_section(run_dir, docs, readme.parent))
-    readme.write_text(text)
+def generated(readme: Path) -> dict[Path, str]:
+    """Every file the records give: path -> text (the README with its headline block replaced)."""
+    results = readme.parent / RESULTS
+    files = {}
+    for record in sorted(p.parent for p in results.glob("*/results.json")):
+        page = results_page if "setup" in _load(record, "results.json") else dagger_page
+        files[results / f"{record.name}.md"] = page(record)
+    demo = results / HEADLINE_RUN
+    if (demo / "results.json").is_file():
+        files[readme] = replace_block(readme.read_text(), HEADLINE, headline(demo, readme.parent), readme)
+    return files
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m caril_policy.evaluation.readme", description=__doc__)
     parser.add_argument("--readme", type=Path, default=Path("README.md"))
-    parser.add_argument("--run", action="append", required=True, help="NAME=DIR of a make demo / experiment run")
+    parser.add_argument("--run", action="append", default=[], help="NAME=DIR of a make demo / experiment run")
     args = parser.parse_args(argv)
     runs = {}
     for item in args.run:
         name, _, directory = item.partition("=")
-        if not (Path(directory) / "eval" / "results.json").is_file():
-            parser.error(f"--run {item}: no eval/results.json under {directory} (run make demo first)")
+        if not name or not (Path(directory) / "eval" / "results.json").is_file():
+            parser.error(f"--run {item}: expected NAME=DIR with DIR/eval/results.json (run make demo first)")
         runs[name] = Path(directory)
-    update_readme(args.readme, runs)
-    print(f"updated {args.readme} from {', '.join(map(str, runs.values()))}")
+    for name, run_dir in runs.items():
+        store_records(name, run_dir, args.readme.parent / RESULTS)
+    files = generated(args.readme)
+    for path, text in files.items():
+        path.write_text(text + ("" if text.endswith("\n") else "\n"))
+    print("wrote " + ", ".join(str(path) for path in files))
     return 0
 
 

@@ -8,6 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from caril_policy.evaluation.arm_names import driving_arms, is_handover
+from caril_policy.evaluation.statistics import FAMILIES, PRIMARY_PAIRS
+
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
 ALPHA = 0.05
 
@@ -27,7 +30,7 @@ def _interval(stat: dict | None, percent: bool = False) -> str:
     return show(stat["mean"]) + (f" [{show(ci[0])}, {show(ci[1])}]" if ci else "")
 
 
-def _rate(arm: dict) -> str:
+def rate_cell(arm: dict) -> str:
     low, high = arm["ci95"]
     share = f"{100 * arm['departure_rate']:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
     return f"{arm['departures']}/{arm['n_trials']} ({share})"
@@ -36,7 +39,7 @@ def _rate(arm: dict) -> str:
 def departures_table(conditions: dict, arms: list[str]) -> list[str]:
     lines = ["| condition | scenarios × runs | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
     for name, condition in conditions.items():
-        cells = [_rate(condition["arms"][arm]) if arm in condition["arms"] else "–" for arm in arms]
+        cells = [rate_cell(condition["arms"][arm]) if arm in condition["arms"] else "–" for arm in arms]
         lines.append(
             f"| {name} | {condition['n_scenarios']} × {condition['n_training_runs']} | " + " | ".join(cells) + " |"
         )
@@ -51,47 +54,133 @@ def _pairs(conditions: dict, first: str | None = None):
                 yield name, *key.split("__vs__"), pair
 
 
-def paired_table(conditions: dict, first: str | None = None) -> list[str]:
+def _points(stat: dict | None) -> str:
+    """A rate difference ``{"mean", "ci95"}`` in percentage points."""
+    if not stat or stat.get("mean") is None:
+        return "–"
+    ci = stat.get("ci95")
+    return f"{100 * stat['mean']:+.0f} pp" + (f" [{100 * ci[0]:+.0f}, {100 * ci[1]:+.0f}]" if ci else "")
+
+
+def significant(pair: dict) -> bool:
+    """The report's rule: the adjusted p (or McNemar's, in results without one) is below ALPHA and the
+    run-aware bootstrap interval of the departure difference excludes 0."""
+    ci = (pair.get("departure_difference") or {}).get("ci95")
+    return pair.get("p_adjusted", pair["mcnemar_p"]) < ALPHA and (ci is None or ci[0] > 0 or ci[1] < 0)
+
+
+def _both_clean(conditions: dict, name: str, a: str, b: str) -> bool:
+    arms = conditions[name]["arms"]
+    return arms[a]["departures"] == 0 and arms[b]["departures"] == 0
+
+
+def paired_table(conditions: dict, first: str | None = None, handover: bool = False) -> list[str]:
+    """One row per compared pair (of driving arms, or of hand-over arms with ``handover``) with at least one
+    departure; the pairs of a condition where neither arm ever departs are one line after the table."""
     lines = [
-        "| condition | a vs b | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p | Fréchet a − b [m] |",
-        "|---|---|---|---|---|---|---|",
+        "| condition | a vs b | family | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p | adjusted p |"
+        " departures a − b | Fréchet a − b [m] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    clean: dict[str, int] = {}
     for name, a, b, pair in _pairs(conditions, first):
+        if (is_handover(a) or is_handover(b)) != handover:
+            continue
+        if _both_clean(conditions, name, a, b):
+            clean[name] = clean.get(name, 0) + 1
+            continue
+        adjusted = pair.get("p_adjusted")
         lines.append(
-            f"| {name} | {a} vs {b} | {pair['n_pairs']} | {pair['rescued']} | {pair['lost']} | "
-            f"{pair['mcnemar_p']:.3g} | {_interval(pair['frechet_difference'])} |"
+            f"| {name} | {a} vs {b} | {pair.get('family', '–')} | {pair['n_pairs']} | {pair['rescued']} | "
+            f"{pair['lost']} | {pair['mcnemar_p']:.3g} | {'–' if adjusted is None else f'{adjusted:.3g}'} | "
+            f"{_points(pair.get('departure_difference'))} | {_interval(pair['frechet_difference'])} |"
         )
+    if len(lines) == 2:
+        lines = []
+    for name, count in clean.items():
+        lines += ["", f"{name}: {count} pair(s) of arms in which neither arm ever departs: nothing to test."]
     return lines
 
 
-def findings(conditions: dict, first: str | None = None) -> list[str]:
-    """One sentence per pair of arms (whose a is ``first``, if given) and condition, saying what is and is
-    not significant at 0.05."""
+def _pair_numbers(conditions: dict, name: str, a: str, b: str, pair: dict) -> str:
+    rate = lambda arm: f"{100 * conditions[name]['arms'][arm]['departure_rate']:.0f}%"  # noqa: E731
+    adjusted = pair.get("p_adjusted", pair["mcnemar_p"])
+    return (
+        f"{name} ({rate(a)} vs {rate(b)}, rescued {pair['rescued']}, lost {pair['lost']}, "
+        f"difference {_points(pair.get('departure_difference'))}, adjusted p = {adjusted:.2g})"
+    )
+
+
+def primary_findings(conditions: dict) -> list[str]:
+    """One line per primary pair (statistics.PRIMARY_PAIRS) that ran: where its difference is significant,
+    where it is not, and where neither arm departs."""
     lines = []
-    for name, a, b, pair in _pairs(conditions, first):
-        rate_a, rate_b = conditions[name]["arms"][a], conditions[name]["arms"][b]
-        discordant = pair["rescued"] + pair["lost"]
-        if discordant == 0:
-            verdict = "no pair differs in departures, so there is nothing to test"
-        elif pair["mcnemar_p"] < ALPHA:
-            better = a if pair["rescued"] > pair["lost"] else b
-            verdict = (
-                f"the difference is significant at {ALPHA} (McNemar p = {pair['mcnemar_p']:.3g}): {better} departs less"
-            )
-        else:
-            verdict = f"the difference is not significant at {ALPHA} (McNemar p = {pair['mcnemar_p']:.3g})"
-        shape = pair["frechet_difference"]
-        if shape["ci95"] is None:
-            fréchet = ""
-        elif shape["ci95"][0] > 0 or shape["ci95"][1] < 0:
-            fréchet = f"; the paired Fréchet difference {_interval(shape)} m excludes 0"
-        else:
-            fréchet = f"; the paired Fréchet difference {_interval(shape)} m includes 0 (no measurable difference)"
-        lines.append(
-            f"- **{name}, {a} vs {b}**: departures {_rate(rate_a)} vs {_rate(rate_b)}; {a} rescued "
-            f"{pair['rescued']} and lost {pair['lost']} of {pair['n_pairs']} paired trials; {verdict}{fréchet}."
-        )
+    for a, b in PRIMARY_PAIRS:
+        present = [(n, c["paired"][f"{a}__vs__{b}"]) for n, c in conditions.items() if f"{a}__vs__{b}" in c["paired"]]
+        if not present:
+            continue
+        parts = {"significant": [], "not significant": [], "no departures to compare": []}
+        for name, pair in present:
+            if _both_clean(conditions, name, a, b):
+                parts["no departures to compare"].append(name)
+            else:
+                verdict = "significant" if significant(pair) else "not significant"
+                parts[verdict].append(_pair_numbers(conditions, name, a, b, pair))
+        said = "; ".join(f"{verdict} in {', '.join(items)}" for verdict, items in parts.items() if items)
+        lines.append(f"- **{a} vs {b}** (primary): {said}.")
     return lines
+
+
+def extremes_line(conditions: dict, arms: list[str]) -> str:
+    """The best and worst driving arm per condition with departures; the conditions where none departs."""
+    parts, quiet = [], []
+    for name, condition in conditions.items():
+        rates = {
+            arm: condition["arms"][arm]["departure_rate"] for arm in driving_arms(arms) if arm in condition["arms"]
+        }
+        if not any(rates.values()):
+            quiet.append(name)
+            continue
+        low, high = min(rates.values()), max(rates.values())
+        best = ", ".join(arm for arm, rate in rates.items() if rate == low)
+        worst = ", ".join(arm for arm, rate in rates.items() if rate == high)
+        parts.append(f"{name}: best {best} ({100 * low:.0f}%), worst {worst} ({100 * high:.0f}%)")
+    text = "- Departure rates, " + ("; ".join(parts) if parts else "no arm departs in any condition")
+    return text + (f"; no arm departs in {', '.join(quiet)}." if quiet and parts else ".")
+
+
+def confidence_line(uncertainty: dict) -> str | None:
+    """How the paper's confidence (max p) does as an error detector against the best score, per split."""
+    parts = []
+    for split, scores in uncertainty.items():
+        own = scores.get("one_minus_max_p", {}).get("auroc")
+        ranked = sorted((s for s in scores if scores[s]["auroc"] is not None), key=lambda s: -scores[s]["auroc"])
+        if own is None or not ranked:
+            continue
+        parts.append(f"{split} {own:.2f} (best: {ranked[0]} {scores[ranked[0]]['auroc']:.2f})")
+    if not parts:
+        return None
+    return (
+        "- The paper's confidence as a detector of regression errors above one bin, AUROC of 1 − max p "
+        "(0.5 = chance): " + "; ".join(parts) + "."
+    )
+
+
+def summary(results: dict) -> list[str]:
+    """The answer first (at most ~10 lines): the primary comparisons, the best and worst arm per
+    condition, the paper's confidence as an error detector, and the rule behind "significant"."""
+    conditions, arms = results["conditions"], list(results["arms"])
+    setup = results["setup"]
+    confidence = confidence_line(results["uncertainty"])
+    return [
+        *primary_findings(conditions),
+        extremes_line(conditions, arms),
+        *([confidence] if confidence else []),
+        f"- {setup['n_training_runs']} training run(s) x {setup['scenarios_per_condition']} scenarios per condition, "
+        "paired by (run, scenario). *Significant* means: the adjusted p is below "
+        f"{ALPHA} (primary pairs: {FAMILIES['primary']}, all others: Benjamini-Hochberg) and the run-aware "
+        "(runs, then scenarios) bootstrap interval of the departure difference excludes 0.",
+    ]
 
 
 def shape_table(conditions: dict, arms: list[str]) -> list[str]:
@@ -266,7 +355,7 @@ def handover_table(curves: dict) -> list[str]:
         for rate, e in by_rate.items():
             lines.append(
                 f"| {score} | {rate} | {_interval(e['interventions_per_km'])} | {_interval(e['expert_share'], True)} | "
-                f"{_interval(e['time_between_interventions'])} | {_rate(e)} |"
+                f"{_interval(e['time_between_interventions'])} | {rate_cell(e)} |"
             )
     return lines
 
@@ -296,10 +385,11 @@ def handover_findings(condition: str, curves: dict, paired: dict) -> list[str]:
         a, b = key.split("__vs__")
         if not b.startswith("handover:random:"):
             continue
-        significant = "significant" if pair["mcnemar_p"] < ALPHA else "not significant"
+        verdict = "significant" if significant(pair) else "not significant"
+        adjusted = pair.get("p_adjusted", pair["mcnemar_p"])
         lines.append(
             f"- {a} vs {b}: rescued {pair['rescued']}, lost {pair['lost']} (McNemar p = {pair['mcnemar_p']:.3g}, "
-            f"{significant} at {ALPHA})."
+            f"adjusted {adjusted:.3g}: {verdict})."
         )
     return lines
 
@@ -323,6 +413,8 @@ def _handover_section(results: dict, rel: dict) -> list[str]:
         "",
         f"![handover]({rel['handover']})",
         "",
+        *paired_table({condition: results["conditions"][condition]}, handover=True),
+        "",
     ]
 
 
@@ -333,8 +425,32 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
     final, headline = setup["final_checkpoint"], setup["headline_condition"]
     rel = {key: figure.relative_to(path.parent).as_posix() for key, figure in figures.items()}
     world = setup["world"]
+    driving = driving_arms(arms)
     lines = [
         "# CARIL closed-loop evaluation",
+        "",
+        f"Does the correction help, where, and how sure? Checkpoint `{final}` of {setup['n_training_runs']} training "
+        "run(s); details, tables and figures below.",
+        "",
+        *summary(results),
+        "",
+        "## Departures per condition and arm",
+        "",
+        *departures_table(conditions, driving),
+        "",
+        f"![departures]({rel['departures']})",
+        "",
+        "## Paired comparisons",
+        "",
+        "Every compared pair of arms that drive alone (hand-over arms: their own section), on the same (run, "
+        "scenario) pairs: exact McNemar p on the discordant departures, the p adjusted within its family (primary: "
+        f"{', '.join(' vs '.join(pair) for pair in PRIMARY_PAIRS)}, {FAMILIES['primary']}; secondary: every other "
+        "pair, Benjamini-Hochberg), and the paired differences with two-level bootstrap intervals (runs, then "
+        "scenarios).",
+        "",
+        *paired_table(conditions),
+        "",
+        "## Setup",
         "",
         f"{setup['n_training_runs']} training run(s) ({', '.join(setup['runs'])}), checkpoint(s) "
         f"{', '.join(setup['checkpoints'])} (`{final}` is reported unless named). World: {world['camera']} camera "
@@ -347,26 +463,14 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
         "Statistics: departure rates with 95% Wilson intervals; means with 95% bootstrap intervals that resample "
         "training runs, then scenarios; arms compared on the same (run, scenario) pairs with an exact McNemar test "
-        "on the discordant departures and a bootstrap interval of the paired Fréchet difference. Pairs within a run "
-        "share a model, so the tests treat them as independent; the per-run table shows the spread between runs.",
-        "",
-        "## What the numbers say",
-        "",
-        *findings(conditions),
-        "",
-        "## Departures per condition and arm",
-        "",
-        *departures_table(conditions, arms),
-        "",
-        f"![departures]({rel['departures']})",
-        "",
-        "## Paired comparisons",
-        "",
-        *paired_table(conditions),
+        "on the discordant departures, adjusted for multiplicity within its family, and bootstrap intervals of the "
+        "paired differences. McNemar treats the pairs within a run as independent although they share a model; "
+        "the bootstrap interval of the departure difference does not, and the per-run table shows the spread "
+        "between runs.",
         "",
         "## Per training run",
         "",
-        *runs_table(conditions, arms),
+        *runs_table(conditions, driving),
         "",
         "## Completion, tracking and route similarity with intervals",
         "",
