@@ -16,8 +16,8 @@ import pytest
 from caril_policy import cli_support
 from caril_policy.data import prepare
 from caril_policy.evaluation import cli as eval_cli
-from caril_policy.evaluation.arms import ARMS, ArmSpec
 from caril_policy.evaluation import readme as readme_cli
+from caril_policy.evaluation.arms import ARMS, ArmSpec
 from caril_policy.evaluation.rollout import STEP_COLUMNS
 
 BIN = Path(sys.executable).parent
