@@ -35,7 +35,7 @@ from caril_policy.evaluation.report import (
     summary,
     uncertainty_findings,
 )
-from caril_policy.evaluation.statistics import PRIMARY_PAIRS
+from caril_policy.evaluation.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
 
 RESULTS = Path("docs") / "results"
 HEADLINE = "headline"  # the README block
@@ -154,8 +154,9 @@ def results_page(record: Path) -> str:
         "",
         "## Paired comparisons",
         "",
-        "Same (run, scenario) pairs; exact McNemar p, adjusted within its family (primary: Holm, secondary: "
-        "Benjamini-Hochberg); differences a − b with two-level bootstrap intervals (runs, then scenarios).",
+        "Same (run, scenario) pairs; exact McNemar p, adjusted within its family (primary: "
+        f"{CORRECTIONS[FAMILIES['primary']]}, secondary: {CORRECTIONS[FAMILIES['secondary']]}); differences a − b "
+        "with two-level bootstrap intervals (runs, then scenarios).",
         "",
         *paired_table(conditions),
         "",

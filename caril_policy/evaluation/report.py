@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from caril_policy.evaluation.arm_names import driving_arms, is_handover
-from caril_policy.evaluation.statistics import FAMILIES, PRIMARY_PAIRS
+from caril_policy.evaluation.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
 
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
 ALPHA = 0.05
@@ -69,14 +69,14 @@ def significant(pair: dict) -> bool:
     return pair.get("p_adjusted", pair["mcnemar_p"]) < ALPHA and (ci is None or ci[0] > 0 or ci[1] < 0)
 
 
-def _both_clean(conditions: dict, name: str, a: str, b: str) -> bool:
-    arms = conditions[name]["arms"]
-    return arms[a]["departures"] == 0 and arms[b]["departures"] == 0
+def _no_discordant(pair: dict) -> bool:
+    """The two arms depart in exactly the same trials (e.g. neither ever does): nothing to test."""
+    return pair["rescued"] + pair["lost"] == 0
 
 
 def paired_table(conditions: dict, first: str | None = None, handover: bool = False) -> list[str]:
-    """One row per compared pair (of driving arms, or of hand-over arms with ``handover``) with at least one
-    departure; the pairs of a condition where neither arm ever departs are one line after the table."""
+    """One row per compared pair (of driving arms, or of hand-over arms with ``handover``) whose departures
+    differ in some trial; the pairs of a condition that depart in the same trials are one line after it."""
     lines = [
         "| condition | a vs b | family | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p | adjusted p |"
         " departures a − b | Fréchet a − b [m] |",
@@ -86,7 +86,7 @@ def paired_table(conditions: dict, first: str | None = None, handover: bool = Fa
     for name, a, b, pair in _pairs(conditions, first):
         if (is_handover(a) or is_handover(b)) != handover:
             continue
-        if _both_clean(conditions, name, a, b):
+        if _no_discordant(pair):
             clean[name] = clean.get(name, 0) + 1
             continue
         adjusted = pair.get("p_adjusted")
@@ -98,7 +98,7 @@ def paired_table(conditions: dict, first: str | None = None, handover: bool = Fa
     if len(lines) == 2:
         lines = []
     for name, count in clean.items():
-        lines += ["", f"{name}: {count} pair(s) of arms in which neither arm ever departs: nothing to test."]
+        lines += ["", f"{name}: {count} pair(s) of arms depart in exactly the same trials: nothing to test."]
     return lines
 
 
@@ -119,10 +119,10 @@ def primary_findings(conditions: dict) -> list[str]:
         present = [(n, c["paired"][f"{a}__vs__{b}"]) for n, c in conditions.items() if f"{a}__vs__{b}" in c["paired"]]
         if not present:
             continue
-        parts = {"significant": [], "not significant": [], "no departures to compare": []}
+        parts = {"significant": [], "not significant": [], "no paired trial differs": []}
         for name, pair in present:
-            if _both_clean(conditions, name, a, b):
-                parts["no departures to compare"].append(name)
+            if _no_discordant(pair):
+                parts["no paired trial differs"].append(name)
             else:
                 verdict = "significant" if significant(pair) else "not significant"
                 parts[verdict].append(_pair_numbers(conditions, name, a, b, pair))
@@ -142,6 +142,9 @@ def extremes_line(conditions: dict, arms: list[str]) -> str:
             quiet.append(name)
             continue
         low, high = min(rates.values()), max(rates.values())
+        if low == high:
+            parts.append(f"{name}: every arm {100 * low:.0f}%")
+            continue
         best = ", ".join(arm for arm, rate in rates.items() if rate == low)
         worst = ", ".join(arm for arm, rate in rates.items() if rate == high)
         parts.append(f"{name}: best {best} ({100 * low:.0f}%), worst {worst} ({100 * high:.0f}%)")
@@ -178,7 +181,8 @@ def summary(results: dict) -> list[str]:
         *([confidence] if confidence else []),
         f"- {setup['n_training_runs']} training run(s) x {setup['scenarios_per_condition']} scenarios per condition, "
         "paired by (run, scenario). *Significant* means: the adjusted p is below "
-        f"{ALPHA} (primary pairs: {FAMILIES['primary']}, all others: Benjamini-Hochberg) and the run-aware "
+        f"{ALPHA} (primary pairs: {CORRECTIONS[FAMILIES['primary']]}, all others: "
+        f"{CORRECTIONS[FAMILIES['secondary']]}) and the run-aware "
         "(runs, then scenarios) bootstrap interval of the departure difference excludes 0.",
     ]
 
@@ -444,9 +448,9 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
         "Every compared pair of arms that drive alone (hand-over arms: their own section), on the same (run, "
         "scenario) pairs: exact McNemar p on the discordant departures, the p adjusted within its family (primary: "
-        f"{', '.join(' vs '.join(pair) for pair in PRIMARY_PAIRS)}, {FAMILIES['primary']}; secondary: every other "
-        "pair, Benjamini-Hochberg), and the paired differences with two-level bootstrap intervals (runs, then "
-        "scenarios).",
+        f"{', '.join(' vs '.join(pair) for pair in PRIMARY_PAIRS)}, {CORRECTIONS[FAMILIES['primary']]}; secondary: "
+        f"every other pair, {CORRECTIONS[FAMILIES['secondary']]}), and the paired differences with two-level "
+        "bootstrap intervals (runs, then scenarios).",
         "",
         *paired_table(conditions),
         "",

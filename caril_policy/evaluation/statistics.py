@@ -29,7 +29,8 @@ BOOTSTRAP_SEED = 20260101
 # The comparisons the experiment is for, named before it runs: the correction against the regression it
 # corrects (paper), and against the classification head alone. Every other pair is secondary.
 PRIMARY_PAIRS = (("caril", "regression"), ("caril", "classification_only"))
-FAMILIES = {"primary": "holm", "secondary": "fdr_bh"}
+FAMILIES = {"primary": "holm", "secondary": "fdr_bh"}  # statsmodels' multipletests methods
+CORRECTIONS = {"holm": "Holm", "fdr_bh": "Benjamini-Hochberg"}
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = CONFIDENCE) -> list[float] | None:
