@@ -7,9 +7,11 @@ Keras' first 120 ResNet-50 layers, i.e. the stem, stages 2-3 and three blocks of
 
 from pathlib import Path
 from urllib.error import URLError
+from urllib.parse import urlparse
 
 import torch
 import torchvision
+from safetensors import safe_open
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
@@ -100,13 +102,48 @@ def build_encoder(backbone: str, image_shape: tuple[int, int, int], weights: str
     return Encoder([stem, *blocks], head, resnet.fc.in_features, frozen_units)
 
 
+def check_encoder(backbone: str, image_shape: tuple[int, int, int], weights: str | None) -> None:
+    """Refuse what :func:`build_encoder` would fail on, without building it or loading weights into it: images too
+    small for pilotnet, a weights file that is missing, unreadable or of another architecture (only its tensor
+    shapes are read), torchvision weights that are neither cached nor downloadable (fetched into torch's cache
+    here, as the policy would fetch them). Raises ``ValueError``, ``FileNotFoundError`` or ``RuntimeError``."""
+    check_weights(backbone, weights)
+    if backbone == "pilotnet":
+        _pilotnet_feature_size(image_shape)
+        return
+    name = weights_name(backbone, weights)
+    if name is None:
+        return
+    if is_weights_file(name):
+        with torch.device("meta"):
+            expected = getattr(torchvision.models, backbone)(weights=None).state_dict()
+        _check_architecture(
+            {key: tuple(t.shape) for key, t in expected.items()}, _state_dict_shapes(name), backbone, name
+        )
+        return
+    enum = torchvision.models.get_weight(name)
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(enum.url).path).name
+    if not cached.is_file():
+        _load_state_dict(name)
+
+
 def _load_into(resnet: nn.Module, backbone: str, weights: str) -> None:
     """Load ``weights`` into ``resnet``; weights of another architecture raise a ValueError naming both."""
     state = _load_state_dict(weights)
-    expected = resnet.state_dict()
-    missing = expected.keys() - state.keys()
-    unexpected = state.keys() - expected.keys()
-    reshaped = [key for key in expected.keys() & state.keys() if state[key].shape != expected[key].shape]
+    _check_architecture(
+        {key: tuple(t.shape) for key, t in resnet.state_dict().items()},
+        {key: tuple(t.shape) for key, t in state.items()},
+        backbone,
+        weights,
+    )
+    resnet.load_state_dict(state)
+
+
+def _check_architecture(expected: dict[str, tuple], found: dict[str, tuple], backbone: str, weights: str) -> None:
+    """A ValueError naming the weights and the backbone when ``found``'s tensor shapes are not ``expected``'s."""
+    missing = expected.keys() - found.keys()
+    unexpected = found.keys() - expected.keys()
+    reshaped = [key for key in expected.keys() & found.keys() if found[key] != expected[key]]
     if missing or unexpected or reshaped:
         example = sorted(reshaped or missing or unexpected)[0]
         raise ValueError(
@@ -114,7 +151,24 @@ def _load_into(resnet: nn.Module, backbone: str, weights: str) -> None:
             f"{len(expected)} tensors have another shape, {len(missing)} are missing, {len(unexpected)} are unexpected "
             f"(first: {example}); pass a torchvision {backbone} state dict"
         )
-    resnet.load_state_dict(state)
+
+
+def _state_dict_shapes(weights: str) -> dict[str, tuple]:
+    """The tensor shapes of a weights file, read without loading its tensors (safetensors header, mmap)."""
+    path = Path(weights).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"backbone weights file {path} does not exist (--policy.pretrained_backbone_weights)")
+    try:
+        if path.suffix == ".safetensors":
+            with safe_open(path, framework="pt") as f:
+                return {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}  # noqa: SIM118 (not iterable)
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        return {key: tuple(value.shape) for key, value in state.items()}
+    except Exception as error:  # safetensors, torch and pickle raise several types for a damaged file
+        raise ValueError(
+            f"backbone weights file {path} is unreadable ({error}); download it again "
+            "(--policy.pretrained_backbone_weights)"
+        ) from None
 
 
 def _load_state_dict(weights: str) -> dict[str, Tensor]:
@@ -138,12 +192,23 @@ def _load_state_dict(weights: str) -> dict[str, Tensor]:
 
 def _pilotnet(image_shape: tuple[int, int, int], frozen_units: int) -> Encoder:
     """The PilotNet / DAVE-2 convolutions (24-36-48 5x5 stride 2, 64-64 3x3), flattened."""
-    channels, height, width = image_shape
-    layout = [(channels, 24, 5, 2), (24, 36, 5, 2), (36, 48, 5, 2), (48, 64, 3, 1), (64, 64, 3, 1)]
-    units = [nn.Sequential(nn.Conv2d(c_in, c_out, k, s), nn.ReLU()) for c_in, c_out, k, s in layout]
+    units = [
+        nn.Sequential(nn.Conv2d(c_in, c_out, k, s), nn.ReLU()) for c_in, c_out, k, s in _pilotnet_layout(image_shape)
+    ]
+    return Encoder(units, nn.Flatten(), _pilotnet_feature_size(image_shape), frozen_units)
+
+
+def _pilotnet_layout(image_shape: tuple[int, int, int]) -> list[tuple[int, int, int, int]]:
+    """(in channels, out channels, kernel, stride) of each PilotNet convolution."""
+    return [(image_shape[0], 24, 5, 2), (24, 36, 5, 2), (36, 48, 5, 2), (48, 64, 3, 1), (64, 64, 3, 1)]
+
+
+def _pilotnet_feature_size(image_shape: tuple[int, int, int]) -> int:
+    """The flattened size of PilotNet's last feature map; a ValueError for images too small to reach it."""
+    _, height, width = image_shape
     size_h, size_w = height, width
-    for _, _, kernel, stride in layout:
+    for _, _, kernel, stride in _pilotnet_layout(image_shape):
         size_h, size_w = (size_h - kernel) // stride + 1, (size_w - kernel) // stride + 1
     if size_h < 1 or size_w < 1:
         raise ValueError(f"images of {height}x{width} are too small for pilotnet (at least 61x61 pixels)")
-    return Encoder(units, nn.Flatten(), 64 * size_h * size_w, frozen_units)
+    return 64 * size_h * size_w

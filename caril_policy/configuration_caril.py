@@ -1,7 +1,8 @@
 """CarilConfig: the LeRobot configuration of the CARIL dual-head steering policy (registered as "caril")."""
 
 import json
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from huggingface_hub.utils import HFValidationError, validate_repo_id
@@ -109,6 +110,8 @@ class CarilConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         """Validate every field; a :class:`~caril_policy.cli_support.ConfigError` names the ``--policy.*`` flag."""
         super().__post_init__()
+        for name in _float_fields(self):
+            _check_finite(self, name)
         if self.backbone not in BACKBONES:
             raise _bad("backbone", f"is {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         try:
@@ -146,8 +149,16 @@ class CarilConfig(PreTrainedConfig):
         for name in ("regression_loss_weight", "classification_loss_weight"):
             if getattr(self, name) < 0:
                 raise _bad(name, f"must be >= 0, got {getattr(self, name)}")
-        if self.steering_scale is not None and self.steering_scale <= 0:
-            raise _bad("steering_scale", f"must be positive, got {self.steering_scale}")
+        for name in ("steering_scale", "steering_range_rad", "optimizer_lr"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
+                raise _bad(name, f"must be positive, got {getattr(self, name)}")
+        for name in ("correction_entropy_threshold", "optimizer_weight_decay"):
+            if getattr(self, name) < 0:
+                raise _bad(name, f"must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.optimizer_lr_decay_rate <= 1.0:
+            raise _bad("optimizer_lr_decay_rate", f"must be in (0, 1], got {self.optimizer_lr_decay_rate}")
+        if self.optimizer_lr_decay_steps < 1:
+            raise _bad("optimizer_lr_decay_steps", f"must be at least 1, got {self.optimizer_lr_decay_steps}")
         if self.normalization_mapping.get("ACTION") is not NormalizationMode.IDENTITY:
             raise ConfigError(
                 "--policy.normalization_mapping['ACTION'] must be IDENTITY: steering_scale maps action units to "
@@ -245,6 +256,18 @@ class CarilConfig(PreTrainedConfig):
     @property
     def reward_delta_indices(self) -> None:
         return None
+
+
+def _float_fields(config: CarilConfig) -> list[str]:
+    """The names of the config's float fields (``float`` or ``float | None``)."""
+    return [f.name for f in fields(config) if f.type in (float, float | None)]
+
+
+def _check_finite(config: CarilConfig, name: str) -> None:
+    """Refuse a float field that is NaN or infinite (every range check passes NaN: it compares False)."""
+    value = getattr(config, name)
+    if value is not None and not (isinstance(value, int | float) and math.isfinite(value)):
+        raise _bad(name, f"must be a finite number, got {value}")
 
 
 def _bad(field: str, problem: str) -> ConfigError:

@@ -20,7 +20,14 @@ benchmarks/README.md):
 
 Training: :func:`install_lerobot_train_frame_cache` (run when LeRobot imports the plugin) makes
 ``lerobot-train`` serve a CARIL policy's training (and eval-split) datasets from decoded frames in
-memory (:mod:`caril_policy.frame_cache`); any other policy trains as LeRobot ships it.
+memory (:mod:`caril_policy.frame_cache`), after refusing in one line a dataset the policy cannot use
+(:func:`caril_policy.dataset_check.check_training_dataset`) or a Hub download that failed;
+:func:`install_lerobot_train_dataset_check` refuses such a dataset, when it is on disk or the Hub is
+offline, before any work; any other policy trains as LeRobot ships it.
+
+Bad flags: :func:`install_one_line_config_errors` makes LeRobot's parser print a
+:class:`~caril_policy.cli_support.ConfigError` as ``error: <message>`` without draccus' "Could not decode
+the value into any of the given types" wrapper (``--policy`` and ``--env`` are unions to draccus).
 
 Evaluation: :func:`install_lerobot_eval_world_check` (run when LeRobot imports the plugin) makes
 ``lerobot-eval`` refuse, while it parses its flags, to drive a CARIL policy in a ``caril_driving`` world
@@ -87,6 +94,11 @@ PINNED: dict[str, tuple[PinnedSource, ...]] = {
         PinnedSource("lerobot.datasets.io_utils:hf_transform_to_torch", "9cd552f68db899c9"),
     ),
     "eval_world_check": (PinnedSource("lerobot.configs.eval:EvalPipelineConfig.__post_init__", "5e0b2b6e2ea219ff"),),
+    "one_line_config_errors": (PinnedSource("draccus.parsers.decoding:decode_union", "c908f398203cec87"),),
+    "train_dataset_check": (
+        PinnedSource("lerobot.configs.train:TrainPipelineConfig.validate", "b4e507cb02352b33"),
+        PinnedSource("lerobot.scripts.lerobot_train:train", "f2c2f33358951ced"),
+    ),
 }
 
 
@@ -242,9 +254,9 @@ def _lerobot_train_module():
     return sys.modules.get(LEROBOT_TRAIN)
 
 
-def _follow(owner, name: str, patch: str, after) -> bool:
-    """Replace ``owner.<name>`` by a wrapper that calls it, then ``after(result, *args)``; once (a wrapped
-    one is recognised) and only when :func:`patch_applies` to ``patch``. True if installed."""
+def _wrap(owner, name: str, patch: str, around) -> bool:
+    """Replace ``owner.<name>`` by ``around(original, *args, **kwargs)``; once (a wrapped one is recognised)
+    and only when :func:`patch_applies` to ``patch``. True if installed."""
     original = getattr(owner, name)
     if getattr(original, "_caril_patch", None) == patch:
         return True
@@ -252,37 +264,138 @@ def _follow(owner, name: str, patch: str, after) -> bool:
         return False
 
     @functools.wraps(original)
-    def followed(*args, **kwargs):
+    def wrapped(*args, **kwargs):
+        return around(original, *args, **kwargs)
+
+    wrapped._caril_patch = patch
+    setattr(owner, name, wrapped)
+    return True
+
+
+def _follow(owner, name: str, patch: str, after) -> bool:
+    """:func:`_wrap` ``owner.<name>`` so that it is followed by ``after(result, *args)``."""
+
+    def around(original, *args, **kwargs):
         result = original(*args, **kwargs)
         after(result, *args)
         return result
 
-    followed._caril_patch = patch
-    setattr(owner, name, followed)
-    return True
+    return _wrap(owner, name, patch, around)
+
+
+def refuse(message: str):
+    """End the command as LeRobot's parser ends it for a bad flag: ``error: <message>`` on stderr, exit code 1."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(1)
+
+
+def _is_caril(cfg) -> bool:
+    from caril_policy.configuration_caril import CarilConfig
+
+    return isinstance(getattr(cfg, "policy", None), CarilConfig)
+
+
+def install_one_line_config_errors() -> bool:
+    """Make draccus' union decoder pass a :class:`~caril_policy.cli_support.ConfigError` through as it is
+    (``error: --policy.x ...``) instead of under "Could not decode the value into any of the given types:"
+    and the union member's name. Every other decoding error reads as draccus writes it. True if installed."""
+    import draccus.parsers.decoding as decoding
+    from draccus.utils import DecodingError
+
+    from caril_policy.cli_support import ConfigError
+
+    def around(original, *types):
+        decode = original(*types)
+
+        def decode_naming_config_errors(raw_value, path=()):
+            try:
+                return decode(raw_value, path)
+            except ConfigError:
+                raise
+            except DecodingError as error:
+                if isinstance(error.__cause__, ConfigError):
+                    raise error.__cause__ from None
+                raise
+
+        return decode_naming_config_errors
+
+    return _wrap(decoding, "decode_union", "one_line_config_errors", around)
+
+
+def install_lerobot_train_dataset_check() -> bool:
+    """Inside ``lerobot-train``, follow ``TrainPipelineConfig.validate`` (the first thing ``train`` does, once
+    ``--policy.path`` / ``--resume`` are resolved) with
+    :func:`~caril_policy.dataset_check.lerobot_train_dataset_problem` for a CARIL policy: a dataset it cannot
+    use, a damaged or (offline) incomplete local copy, or an offline Hub, end the command in one line
+    (:func:`refuse`) before the accelerator, the dataset, the frame cache or the policy is made. True if installed."""
+    module = _lerobot_train_module()
+    if module is None:
+        return False
+    from lerobot.configs.train import TrainPipelineConfig
+
+    def check(_, cfg) -> None:
+        if _is_caril(cfg):
+            from caril_policy.dataset_check import lerobot_train_dataset_problem
+
+            problem = lerobot_train_dataset_problem(cfg.dataset, cfg.policy)
+            if problem is not None:
+                refuse(problem)
+
+    return _follow(TrainPipelineConfig, "validate", "train_dataset_check", check)
 
 
 def install_lerobot_train_frame_cache() -> bool:
-    """Inside ``lerobot-train``, wrap its ``make_train_eval_datasets`` so that a CARIL policy's datasets
-    get a decoded-frame cache (:func:`caril_policy.frame_cache.attach_frame_cache`). True if installed."""
+    """Inside ``lerobot-train``, wrap its ``make_train_eval_datasets`` so that, for a CARIL policy, a failed Hub
+    download and a dataset the policy cannot use end in one line (:func:`refuse`), and its datasets get a
+    decoded-frame cache (:func:`caril_policy.frame_cache.attach_frame_cache`). True if installed."""
     module = _lerobot_train_module()
     if module is None or not hasattr(module, "make_train_eval_datasets"):
         return False
 
-    def attach(made, cfg) -> None:
-        from caril_policy.configuration_caril import CarilConfig
+    def make_for_caril(original, cfg, *args, **kwargs):
+        if not _is_caril(cfg):
+            return original(cfg, *args, **kwargs)
+        from caril_policy.dataset_check import check_training_dataset
+        from caril_policy.frame_cache import attach_frame_cache
 
-        if isinstance(getattr(cfg, "policy", None), CarilConfig):
-            from caril_policy.frame_cache import attach_frame_cache
+        try:
+            made = original(cfg, *args, **kwargs)
+        except Exception as error:
+            problem = _hub_problem(error)
+            if problem is None:
+                raise
+            refuse(
+                f"--dataset.repo_id={cfg.dataset.repo_id}: cannot get the dataset from the Hub ({problem}); "
+                "check the repo id and the network, or pass --dataset.root=<a local LeRobot dataset>"
+            )
+        datasets = [dataset for dataset in made if dataset is not None]
+        for dataset in datasets:
+            try:
+                check_training_dataset(cfg.policy, dataset.meta.features)
+            except (ValueError, FileNotFoundError, RuntimeError) as error:
+                refuse(
+                    f"--dataset.repo_id={cfg.dataset.repo_id}: the CARIL policy cannot train on this dataset: {error}"
+                )
+        for dataset in datasets:
+            attach_frame_cache(dataset)
+        return made
 
-            for dataset in made:
-                if dataset is not None:
-                    attach_frame_cache(dataset)
-
-    installed = _follow(module, "make_train_eval_datasets", "frame_cache", attach)
+    installed = _wrap(module, "make_train_eval_datasets", "frame_cache", make_for_caril)
     if installed:
         logging.getLogger(__name__).debug("lerobot-train: CARIL frame cache installed")
     return installed
+
+
+def _hub_problem(error: BaseException) -> str | None:
+    """The last line of the first Hugging Face Hub or network error in ``error``'s chain, else None."""
+    while error is not None:
+        if type(error).__module__.startswith(("huggingface_hub", "httpx", "requests")) or isinstance(
+            error, ConnectionError
+        ):
+            lines = [line for line in str(error).splitlines() if line.strip()]
+            return f"{type(error).__name__}: {lines[-1] if lines else ''}".rstrip(": ")
+        error = error.__cause__ or error.__context__
+    return None
 
 
 # ----------------------------------------------------------------------------------------------

@@ -16,11 +16,13 @@ import numpy as np
 # checks
 
 
-def dataset_problem(root: Path) -> str | None:
+def dataset_problem(root: Path, missing_ok: bool = False) -> str | None:
     """Why ``root`` is not a complete local LeRobotDataset v3 (``None`` when it is one).
 
     Checks the files LeRobot needs to load it without the Hub: ``meta/info.json`` (version 3.x),
-    ``meta/tasks.parquet``, the episode metadata and every data (and video) file it references.
+    ``meta/tasks.parquet``, the episode metadata and every data (and video) file it references, and that each
+    data file is a readable parquet file (a truncated one has no footer). ``missing_ok``: data or video files
+    that are absent are no problem (LeRobot downloads them into an explicit root); damaged ones still are.
     """
     import pyarrow.parquet as pq
 
@@ -74,8 +76,14 @@ def dataset_problem(root: Path) -> str | None:
             )
         }
     missing = sorted(p for p in data_files if not (root / p).is_file())
-    if missing:
+    if missing and not missing_ok:
         return f"{root} is incomplete: {len(missing)} data file(s) missing, e.g. {missing[0]}"
+    for path in sorted(set(data_files) - set(missing)):
+        if path.endswith(".parquet"):
+            try:
+                pq.read_metadata(root / path)
+            except Exception as error:  # pyarrow raises several types for truncated files
+                return f"{root / path} is damaged ({error}); copy or download the dataset again"
     return None
 
 
