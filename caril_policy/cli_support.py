@@ -4,7 +4,8 @@ of the system reaches the person at the terminal.
 * Each command's ``main()`` parses its arguments and validates everything it can before any work starts
   (a :class:`UsageError` becomes argparse's usage message and exit code 2), then runs and prints.
 * The console scripts run ``main()`` under :func:`run_command`: a failure of the system (read-only or full
-  disk, a path through a regular file, a missing file) or a broken file (:class:`BrokenFileError`) ends in
+  disk, a path through a regular file, a missing file, a killed worker: :class:`StoppedError`) or a broken
+  file (:class:`BrokenFileError`) ends in
   one sentence naming the path and what to do, exit code 1; ``CARIL_DEBUG=1`` shows the traceback instead.
 * ``CarilConfig`` and the ``caril_driving`` env config raise :class:`ConfigError` naming the
   ``--policy.*`` / ``--env.*`` flag, which ``lerobot-train`` and ``lerobot-eval`` print before any work.
@@ -31,6 +32,11 @@ class UsageError(ValueError):
 
 class BrokenFileError(ValueError):
     """A file that exists but cannot be used (invalid JSON, missing keys); the message names it and what to do."""
+
+
+class StoppedError(RuntimeError):
+    """A run stopped by something outside the command (a killed worker process); the message says what
+    happened and what to do."""
 
 
 class ConfigError(DecodingError):
@@ -109,8 +115,9 @@ _FIRST_IMAGE_WRITE_ERROR = _FirstErrorOnly()
 
 
 def describe_failure(error: BaseException, argv: Sequence[str], output_flags: Sequence[str]) -> str | None:
-    """One sentence for the first OSError or :class:`BrokenFileError` in ``error``'s chain, else None."""
-    while error is not None and not isinstance(error, OSError | BrokenFileError):
+    """One sentence for the first OSError, :class:`BrokenFileError` or :class:`StoppedError` in ``error``'s chain,
+    else None."""
+    while error is not None and not isinstance(error, OSError | BrokenFileError | StoppedError):
         error = error.__cause__ or error.__context__
     if error is None:
         return None

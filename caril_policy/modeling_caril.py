@@ -149,13 +149,15 @@ class CarilPolicy(PreTrainedPolicy):
         ``_mode`` / ``_temperature`` for this call (an evaluator's arm chooses how the policy acts
         without touching its config);
         ``generators`` (one per batch row) replace the policy's own correction generator, so each row
-        draws from a stream of its own. Raises ``ValueError`` for images of another shape than the
-        config's or holding NaN / inf.
+        draws from a stream of its own. The steering is bounded to what the policy was trained on (model units
+        [-1, 1], i.e. +-1/steering_scale action units). Raises ``ValueError`` naming the image feature for images
+        of another shape than the config's, holding NaN / inf, or of another dtype than float or uint8 (uint8 is
+        taken as 0-255); the pipeline's :class:`~caril_policy.processor_caril.ImageCheckStep` also refuses float
+        images outside [0, 1] before it normalises them.
         """
         if self.training:  # dropout off; eval() walks every module, so only call it when needed
             self.eval()
-        images = batch[self.image_key]
-        check_image(images, self.image_key, self.config.image_features[self.image_key].shape)
+        images = check_image(batch[self.image_key], self.image_key, self.config.image_features[self.image_key].shape)
         regression, logits = self.model(images)
         probs = (logits / (self.config.correction_temperature if temperature is None else temperature)).softmax(dim=1)
         result = correct_steering(
@@ -170,7 +172,7 @@ class CarilPolicy(PreTrainedPolicy):
             generator=self._correction_generator(regression.device) if generators is None else generators,
         )
         enabled = self.config.correction_enabled if correction is None else correction
-        steering = result.steering if enabled else regression
+        steering = (result.steering if enabled else regression).clamp(-1.0, 1.0)  # the labels' range, model units
         action = to_action_units(steering, self.config.steering_scale).unsqueeze(1)
         self.last_step = CarilStep(regression, probs, result, action)
         return action

@@ -210,7 +210,7 @@ def _from_mean(loaded: LoadedPolicy, mean: torch.Tensor, probs: torch.Tensor, ex
     policy = loaded.policy
     scale = policy.config.steering_scale
     correction = correct_steering(mean, probs, policy.bin_edges, tau=policy.config.correction_tau, mode="expected")
-    raw = to_action_units(mean, scale).unsqueeze(1)
+    raw = to_action_units(mean.clamp(-1.0, 1.0), scale).unsqueeze(1)  # bounded as select_action bounds it
     action = loaded.postprocessor(raw).numpy()
     scores = single_pass_scores(mean, correction, policy.bin_edges)
     diagnostics = _diagnostics(mean, correction, raw[:, 0], scale) | {"disagreement": scores["disagreement"]} | extra

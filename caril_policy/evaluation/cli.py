@@ -12,6 +12,7 @@ same for every arm and run); results are per run and pooled, with intervals and 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import shutil
 import sys
@@ -170,6 +171,32 @@ def trained_world(config) -> World:
     return config.trained_world(fallback=World())
 
 
+def check_same_steering_scale(configs: dict) -> None:
+    """Refuse checkpoints with different steering scales: the ensemble and the offline scores average the
+    networks' outputs in model units, which only mean the same steering at the same scale."""
+    scales = {path: config.steering_scale for path, config in configs.items()}
+    if len(set(scales.values())) > 1:
+        listed = ", ".join(f"{path}: {scale:g}" for path, scale in scales.items())
+        raise UsageError(
+            f"the checkpoints have different steering scales ({listed}); caril-eval averages their outputs in model "
+            "units (the ensemble, the offline scores), so evaluate together only runs trained on datasets of one "
+            "steering scale (--policy.steering_scale), or each run on its own"
+        )
+
+
+def world_difference(worlds: dict[str, World]) -> str:
+    """One sentence naming the :class:`World` fields in which two of the checkpoints' worlds differ."""
+    (first, a), (second, b) = next(
+        pair for pair in itertools.combinations(worlds.items(), 2) if pair[0][1] != pair[1][1]
+    )
+    differences = "; ".join(
+        f"{name} {getattr(a, name)!r} in {first} vs {getattr(b, name)!r} in {second}"
+        for name in World.__dataclass_fields__
+        if getattr(a, name) != getattr(b, name)
+    )
+    return f"the checkpoints were trained for different worlds: {differences}; evaluate together only runs of one world"
+
+
 def training_dataset_root(checkpoint: str) -> Path | None:
     """The local root of the dataset a checkpoint was trained on, from its train_config.json."""
     config = Path(checkpoint) / "train_config.json"
@@ -190,6 +217,7 @@ def validate(args) -> dict:
         ("--scenarios", args.scenarios, 1),
         ("--n-points", args.n_points, 10),
         ("--workers", args.workers, 1),
+        ("--seed", args.seed, 0),
     ):
         if value < low:
             raise UsageError(f"{name} must be at least {low}, got {value}")
@@ -232,9 +260,11 @@ def validate(args) -> dict:
                 }[arm.needs]
             )
     paths = [path for checkpoints in runs.values() for path in checkpoints.values()]
-    worlds = {trained_world(CarilConfig.from_pretrained(p)) for p in paths}
+    configs = {path: CarilConfig.from_pretrained(path) for path in paths}
+    check_same_steering_scale(configs)
+    worlds = {trained_world(config) for config in configs.values()}
     if len(worlds) > 1:
-        raise UsageError(f"the checkpoints were trained for different worlds: {sorted(map(str, worlds))}")
+        raise UsageError(world_difference({path: trained_world(config) for path, config in configs.items()}))
     data_root = training_dataset_root(paths[-1])
     test_root = args.test_dataset or (data_root.parent / "test" if data_root is not None else None)
     if test_root is None or not (test_root / "meta" / "info.json").is_file():
@@ -398,15 +428,24 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
 
 def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
+    output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
+    shutil.rmtree(output, ignore_errors=True)
+    output.mkdir(parents=True)
+    try:
+        return _run(args, plan, output)
+    except BaseException:
+        shutil.rmtree(output, ignore_errors=True)  # nothing half-done left beside the output
+        raise
+
+
+def _run(args, plan: dict, output: Path) -> dict:
+    """:func:`run` writing into ``output`` (the staging directory), then moving it to ``--output``."""
     import pandas as pd
 
     from caril_policy.evaluation.arms import arm_spec
     from caril_policy.evaluation.figures import write_figures
     from caril_policy.evaluation.report import write_report
 
-    output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
-    shutil.rmtree(output, ignore_errors=True)
-    output.mkdir(parents=True)
     started = time.perf_counter()
     protocol = plan["protocol"]
     labels = list(next(iter(plan["runs"].values())))
@@ -414,7 +453,8 @@ def run(args, plan: dict) -> dict:
     pd.concat([e["rows"] for e in evaluated.values()], ignore_index=True).to_csv(output / "trials.csv", index=False)
     checkpoints = {label: e["results"] for label, e in evaluated.items()}
     final = checkpoints[labels[-1]]
-    headline = next((c.name for c in protocol.conditions if c.suite == "paper"), protocol.conditions[0].name)
+    # The paper's Tables IV-VI (top-level routes / overall / paired) are of its routes: only when they ran.
+    headline = next((c.name for c in protocol.conditions if c.suite == "paper"), None)
     first_run = next(iter(plan["runs"]))
     handover_condition = next(
         (c.name for c in protocol.conditions if any(protocol.runs_in(a, c) for a in protocol.arm_conditions)), None
@@ -445,7 +485,7 @@ def run(args, plan: dict) -> dict:
         "n_training_runs": len(plan["runs"]),
         "classification": final["classification"][first_run],
         **{k: final[k] for k in ("classification_spread", "calibration", "uncertainty", "failure_prediction")},
-        **{k: final["conditions"][headline][k] for k in ("routes", "overall", "paired")},
+        **({k: final["conditions"][headline][k] for k in ("routes", "overall", "paired")} if headline else {}),
         "handover": final["conditions"][handover_condition]["handover"] if handover_condition else {},
         "conditions": final["conditions"],
         "checkpoints": checkpoints,

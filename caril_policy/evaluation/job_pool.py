@@ -13,6 +13,7 @@ import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
+from caril_policy.cli_support import StoppedError
 from caril_policy.evaluation.arms import ArmContext
 from caril_policy.evaluation.experiment import Protocol, run_arm
 
@@ -60,7 +61,7 @@ def run_jobs(
 ) -> list:
     """Each job's :func:`run_arm` result, in the order of ``jobs``; ``progress()`` is called as each finishes.
     ``workers`` > 1 runs them in that many spawned processes (the contexts are sent to each once); the
-    first job that fails stops the rest and raises its error."""
+    first job that fails stops the rest and raises its error (a :class:`StoppedError` for a worker that died)."""
     workers = max(1, min(workers, len(jobs)))
     if workers == 1:
         _init_worker(contexts, protocol, label, logs_dir)
@@ -71,6 +72,7 @@ def run_jobs(
         return results
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     executor = ProcessPoolExecutor(
         workers,
@@ -79,12 +81,19 @@ def run_jobs(
         # Plain pickle: multiprocessing's own would share every tensor through a file descriptor.
         initargs=(pickle.dumps(contexts), protocol, label, logs_dir),
     )
+    finished = 0
     try:
         futures = {executor.submit(_run_job, job): position for position, job in enumerate(jobs)}
         results = [None] * len(jobs)
         for future in as_completed(futures):
             results[futures[future]] = future.result()
+            finished += 1
             progress()
         return results
+    except BrokenProcessPool:
+        raise StoppedError(
+            f"an evaluation worker process died (killed, or out of memory) after {finished} of {len(jobs)} arm x run "
+            "jobs; nothing was written to the output: run the same command again (fewer --workers need less memory)"
+        ) from None
     finally:
         executor.shutdown(wait=True, cancel_futures=True)

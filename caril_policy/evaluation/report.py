@@ -164,6 +164,25 @@ def paper_tables(condition: dict, arms: list[str]) -> list[str]:
     return lines
 
 
+def _paper_section(conditions: dict, headline: str | None, arms: list[str], n_points: int) -> list[str]:
+    """Tables IV-VI for the ``paper`` condition (``headline``), or a line saying it did not run."""
+    if headline is None:
+        return [
+            "## Route similarity on the paper's routes (paper Tables IV-VI)",
+            "",
+            "Not evaluated: the paper's tables are of its three routes, the `paper` condition, which this evaluation "
+            "did not run (add it to `--conditions`). Each condition's route similarity is in the tables above.",
+        ]
+    return [
+        f"## Route similarity, condition `{headline}` (paper Tables IV-VI)",
+        "",
+        f"Means (population std) over all trials and runs; curves resampled by arc length to {n_points} points, so "
+        "DTW is a sum over that many matched points.",
+        "",
+        *paper_tables(conditions[headline], arms),
+    ]
+
+
 def distributions_table(distributions: dict) -> list[str]:
     lines = [
         "| suite | lane width [m] | turns | radius [m] | arc [deg] | straights [m] | meaning |",
@@ -409,12 +428,7 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
         f"![confusion matrix]({rel['confusion_matrix']})",
         "",
-        f"## Route similarity, condition `{headline}` (paper Tables IV-VI)",
-        "",
-        f"Means (population std) over all trials and runs; curves resampled by arc length to {setup['n_points']} "
-        "points, so DTW is a sum over that many matched points.",
-        "",
-        *paper_tables(conditions[headline], arms),
+        *_paper_section(conditions, headline, arms, setup["n_points"]),
         "",
         "## Scenarios",
         "",
