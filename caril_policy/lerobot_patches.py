@@ -32,8 +32,9 @@ the value into any of the given types" wrapper (``--policy`` and ``--env`` are u
 Evaluation: :func:`install_lerobot_eval_world_check` (run when LeRobot imports the plugin) makes
 ``lerobot-eval`` refuse, while it parses its flags, to drive a CARIL policy in a ``caril_driving`` world
 with another steering range, image size or camera than it was trained with (unless
-``--env.allow_world_mismatch=true``); every other pairing of policy and env runs as LeRobot ships it.
-The only patch that changes behaviour rather than speed.
+``--env.allow_world_mismatch=true``), or a CARIL checkpoint whose weights file is damaged; every other
+pairing of policy and env runs as LeRobot ships it. It, the training checks and the one-line config errors
+are the patches that change behaviour (what is refused, and how) rather than speed.
 """
 
 from __future__ import annotations
@@ -406,14 +407,23 @@ def install_lerobot_eval_world_check() -> bool:
     """Follow ``EvalPipelineConfig.__post_init__`` (where lerobot-eval loads ``--policy.path``) with the
     ``caril_driving`` env config's :meth:`~caril_policy.sim.lerobot_env.CarilDrivingEnvConfig.check_policy`,
     so that a CARIL policy and a driving world it was not trained in are refused while the command line is
-    parsed (``error: ...``, exit code 1), before any env, policy or rollout is made. LeRobot has no hook that
-    sees both configs: ``make_env`` and ``get_env_processors`` get the env's only, ``make_policy`` does not pass
-    it on. True if installed."""
+    parsed (``error: ...``, exit code 1), before any env, policy or rollout is made; so is a CARIL checkpoint
+    whose ``model.safetensors`` is damaged (:func:`~caril_policy.modeling_caril.check_checkpoint_weights`).
+    LeRobot has no hook that sees both configs: ``make_env`` and ``get_env_processors`` get the env's only,
+    ``make_policy`` does not pass it on. True if installed."""
     from lerobot.configs.eval import EvalPipelineConfig
 
     def check(_, config) -> None:
+        from caril_policy.cli_support import BrokenFileError, ConfigError
         from caril_policy.sim.lerobot_env import CarilDrivingEnvConfig
 
+        if _is_caril(config) and config.policy.pretrained_path is not None:
+            from caril_policy.modeling_caril import check_checkpoint_weights
+
+            try:
+                check_checkpoint_weights(config.policy.pretrained_path)
+            except BrokenFileError as error:
+                raise ConfigError(f"--policy.path: {error}") from None
         if isinstance(config.env, CarilDrivingEnvConfig):
             config.env.check_policy(config.policy)
 

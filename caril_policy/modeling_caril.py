@@ -10,15 +10,19 @@ numbers the action was decided with.
 import contextvars
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
+from safetensors import safe_open
 from torch import Tensor, nn
 
 from caril_policy.backbones import build_encoder
 from caril_policy.caril_metadata import caril_metadata_path, read_caril_metadata
+from caril_policy.cli_support import BrokenFileError
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.correction import CorrectionResult, correct_steering
 from caril_policy.processor_caril import check_image
@@ -95,9 +99,11 @@ class CarilPolicy(PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: CarilConfig | None = None, **kwargs) -> "CarilPolicy":
         """LeRobot's loader; the config comes from :meth:`CarilConfig.from_pretrained`, which names a missing
-        path and another policy's checkpoint."""
+        path and another policy's checkpoint; a damaged local ``model.safetensors`` is a
+        :class:`~caril_policy.cli_support.BrokenFileError` naming it (:func:`check_checkpoint_weights`)."""
         if config is None:
             config = CarilConfig.from_pretrained(pretrained_name_or_path, **kwargs)
+        check_checkpoint_weights(pretrained_name_or_path)
         token = _LOADING_CHECKPOINT.set(True)
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
@@ -183,6 +189,22 @@ class CarilPolicy(PreTrainedPolicy):
         if self._generator is None or self._generator.device != device:
             self._generator = torch.Generator(device=device).manual_seed(self.config.correction_seed)
         return self._generator
+
+
+def check_checkpoint_weights(pretrained_name_or_path) -> None:
+    """Refuse a local checkpoint whose ``model.safetensors`` cannot be read (truncated, not safetensors) with a
+    :class:`~caril_policy.cli_support.BrokenFileError` naming the file; reads its header only. A Hub repo id or a
+    directory without the file is left to LeRobot's loader."""
+    path = Path(pretrained_name_or_path).expanduser() / SAFETENSORS_SINGLE_FILE
+    if not path.is_file():
+        return
+    try:
+        with safe_open(path, framework="pt"):  # checks the header against the file's size
+            pass
+    except Exception as error:  # safetensors raises its own type, OSError, ...
+        raise BrokenFileError(
+            f"{path} is damaged ({error}); the checkpoint cannot be loaded: copy it again or use another checkpoint"
+        ) from None
 
 
 def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:

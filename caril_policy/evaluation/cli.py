@@ -211,6 +211,7 @@ def validate(args) -> dict:
     from caril_policy.configuration_caril import CarilConfig
     from caril_policy.evaluation.arms import check_arms
     from caril_policy.evaluation.experiment import Protocol
+    from caril_policy.modeling_caril import check_checkpoint_weights
 
     for name, value, low in (
         ("--trials", args.trials, 1),
@@ -261,6 +262,8 @@ def validate(args) -> dict:
             )
     paths = [path for checkpoints in runs.values() for path in checkpoints.values()]
     configs = {path: CarilConfig.from_pretrained(path) for path in paths}
+    for path in paths:
+        check_checkpoint_weights(path)  # a damaged model.safetensors: one sentence naming it, before any work
     check_same_steering_scale(configs)
     worlds = {trained_world(config) for config in configs.values()}
     if len(worlds) > 1:
