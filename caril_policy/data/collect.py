@@ -41,6 +41,7 @@ from caril_policy.data.metadata import DEFAULT_NUM_BINS, STORAGES, read_caril_me
 from caril_policy.data.recording import record_pending
 from caril_policy.data.shards import Staging, staging_dir_for
 from caril_policy.data.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
+from caril_policy.output_lock import OutputLockedError, lock_output, unlock_output
 from caril_policy.sim.world import IMAGE_SIDES, World
 
 DEFAULT_TOWNS = ("town_a", "town_b")
@@ -264,7 +265,24 @@ def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def check_output(args: argparse.Namespace, config: dict[str, Any]) -> Staging:
-    """Errors for the output / staging state; returns the staging directory."""
+    """Errors for the output / staging state; returns the staging directory. Holds the output's lock
+    (:func:`~caril_policy.output_lock.lock_output`) from here on: one caril-collect per ``--output``."""
+    output: Path = args.output
+    try:
+        lock_output(output)
+    except OutputLockedError as error:
+        raise UsageError(
+            f"--output {output} is being written right now by another caril-collect (pid {error.pid}); wait for it "
+            "to finish (or stop it, then --resume), or choose another --output"
+        ) from None
+    try:
+        return _check_output_state(args, config)
+    except BaseException:
+        unlock_output(output)
+        raise
+
+
+def _check_output_state(args: argparse.Namespace, config: dict[str, Any]) -> Staging:
     output: Path = args.output
     staging = Staging(staging_dir_for(output))
     if output.exists() and not output.is_dir():
@@ -313,8 +331,14 @@ def _validate(args: argparse.Namespace) -> tuple[dict[str, Any], Staging]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args, (config, staging) = parse_and_validate(build_parser(), argv, _validate)
-    output: Path = args.output
+    try:
+        return _collect(args, argv, config, staging)
+    finally:
+        unlock_output(args.output)
 
+
+def _collect(args: argparse.Namespace, argv: list[str], config: dict[str, Any], staging: Staging) -> int:
+    output: Path = args.output
     if args.overwrite:
         if output.exists() and any(output.iterdir()):
             remove_dataset_dir(output)

@@ -7,7 +7,7 @@ codebase version); ``pull`` is ``LeRobotDataset(repo_id, root=...)``, which down
 into the root (and ``pull`` records the repo id and revision there), or loads it without any network
 call when the root already holds the complete dataset that an earlier ``pull`` recorded as that repo id
 (and revision, when given); any other existing root is refused, nothing is overwritten without
-``--overwrite``.
+``--overwrite``. A download goes beside the root (``<root>.pulling``) and replaces it only once complete.
 """
 
 from __future__ import annotations
@@ -199,14 +199,29 @@ def push(args: argparse.Namespace) -> None:
     print(f"pushed {args.root} ({dataset.meta.total_frames} frames) to https://huggingface.co/datasets/{args.repo_id}")
 
 
+def staging_root(root: Path) -> Path:
+    """Where ``pull`` downloads before the dataset replaces ``root``."""
+    return Path(root).with_name(Path(root).name + ".pulling")
+
+
 def pull(args: argparse.Namespace, state: str) -> None:
+    """Load a complete root, or download beside it (:func:`staging_root`) and swap the download in once it is
+    complete: a failed download (offline, a wrong repo id) leaves the root as it was and nothing beside it."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    if state == "download" and args.overwrite and args.root.exists():
-        remove_dataset_dir(args.root)
-    dataset = LeRobotDataset(args.repo_id, root=args.root, revision=args.revision)
-    if state == "download":
-        record_pull(args.root, args.repo_id, dataset.revision)  # the revision LeRobot resolved, e.g. v3.0
+    if state == "complete":
+        dataset = LeRobotDataset(args.repo_id, root=args.root, revision=args.revision)
+    else:
+        staging = staging_root(args.root)
+        shutil.rmtree(staging, ignore_errors=True)  # a killed pull's leftovers
+        try:
+            dataset = LeRobotDataset(args.repo_id, root=staging, revision=args.revision)
+            record_pull(staging, args.repo_id, dataset.revision)  # the revision LeRobot resolved, e.g. v3.0
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        remove_dataset_dir(args.root)  # the old dataset (or an empty directory) goes only now
+        staging.rename(args.root)
     how = "already complete, loaded without downloading" if state == "complete" else "downloaded"
     print(
         f"{args.repo_id}: {dataset.meta.total_frames} frames, {dataset.meta.total_episodes} episodes at "
@@ -237,7 +252,6 @@ def main(argv: list[str] | None = None) -> int:
         RepositoryNotFoundError,
     )
 
-    created = args.command == "pull" and not args.root.exists()
     try:
         if args.command == "push":
             push(args)
@@ -254,9 +268,6 @@ def main(argv: list[str] | None = None) -> int:
     except HfHubHTTPError as error:
         print(f"caril-hub: the Hub refused the request: {error}", file=sys.stderr)
         return 1
-    finally:
-        if created and args.root.is_dir() and not any(args.root.rglob("*.parquet")):
-            shutil.rmtree(args.root, ignore_errors=True)  # nothing usable came down: leave no half root
     if args.command == "card":
         card = render_dataset_card(args.root, args.repo_id, args.license)
         if args.output:
