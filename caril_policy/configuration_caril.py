@@ -108,7 +108,8 @@ class CarilConfig(PreTrainedConfig):
     optimizer_weight_decay: float = 0.0
 
     def __post_init__(self) -> None:
-        """Validate every field; a :class:`~caril_policy.cli_support.ConfigError` names the ``--policy.*`` flag."""
+        """Validate every field (each float field finite first: NaN passes every range comparison); a
+        :class:`~caril_policy.cli_support.ConfigError` names the ``--policy.*`` flag."""
         super().__post_init__()
         for name in _float_fields(self):
             _check_finite(self, name)

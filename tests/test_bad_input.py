@@ -25,7 +25,6 @@ from caril_policy.dataset_check import check_training_dataset
 from caril_policy.evaluation import calibrate
 from caril_policy.evaluation import cli as eval_cli
 from caril_policy.evaluation.job_pool import Job, run_jobs
-from caril_policy.evaluation.report import _paper_section
 from caril_policy.sim import World
 from tests.synthetic import pilotnet_policy, write_steering_dataset
 
@@ -269,12 +268,8 @@ def test_a_second_caril_collect_into_a_running_ones_output_is_refused_as_running
     assert not collect.staging_dir_for(out).exists() and not (tmp_path / "raw.lock").exists()
 
 
-# 7. the paper's tables only from the paper condition
-
-
-def test_without_the_paper_condition_no_paper_tables_are_claimed():
-    lines = "\n".join(_paper_section({"nominal": {}}, None, ["caril"], 50))
-    assert "Not evaluated" in lines and "`paper` condition" in lines and "| route |" not in lines
+# 7. the paper's tables only from the paper condition: tests/test_pipeline.py::
+# test_without_the_paper_condition_no_paper_tables_are_claimed (it needs the pipeline's trained runs)
 
 
 # 8. a truncated model.safetensors

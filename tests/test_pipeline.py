@@ -247,6 +247,19 @@ def test_a_new_arm_is_one_entry_in_the_arm_table(pipeline, tmp_path, monkeypatch
     assert "steer_left" in (output / "report.md").read_text()
 
 
+def test_without_the_paper_condition_no_paper_tables_are_claimed(pipeline, tmp_path):
+    """Tables IV-VI (and the top-level routes / overall / paired keys) are the paper's routes' only."""
+    output = tmp_path / "eval"
+    args = ["--arms", "regression", "--conditions", "nominal", "--scenarios", "1", "--n-points", "50"]
+    assert eval_cli.main([*train_dirs(pipeline), "--output", str(output), *args]) == 0
+    results = json.loads((output / "results.json").read_text())
+    assert not {"routes", "overall", "paired"} & set(results) and results["setup"]["headline_condition"] is None
+    assert set(results["conditions"]) == {"nominal"}
+    report = (output / "report.md").read_text()
+    assert "Not evaluated: the paper's tables are of its three routes" in report
+    assert "condition `nominal` (paper Tables IV-VI)" not in report
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
