@@ -35,7 +35,9 @@ def check_training_dataset(config: CarilConfig, features: dict[str, dict]) -> No
         probe.input_features = {key: ft for key, ft in policy_features.items() if key not in probe.output_features}
     probe.validate_features()
     image_shape = tuple(probe.image_features[probe.image_feature_key].shape)
-    check_encoder(probe.backbone, image_shape, probe.pretrained_backbone_weights)
+    # A policy loaded from a checkpoint (--policy.path, --resume) takes its weights from there, never these.
+    weights = None if probe.pretrained_path is not None else probe.pretrained_backbone_weights
+    check_encoder(probe.backbone, image_shape, weights)
 
 
 def lerobot_train_dataset_problem(dataset, config: CarilConfig) -> str | None:
