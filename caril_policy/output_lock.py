@@ -31,7 +31,8 @@ def lock_output(output: Path) -> None:
     path = lock_path(output)
     if path in _HELD:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.parent.exists():  # (a parent that is a regular file fails below, naming the path)
+        path.parent.mkdir(parents=True)
     while True:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
