@@ -10,15 +10,19 @@ numbers the action was decided with.
 import contextvars
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
+from safetensors import safe_open
 from torch import Tensor, nn
 
 from caril_policy.backbones import build_encoder
 from caril_policy.caril_metadata import caril_metadata_path, read_caril_metadata
+from caril_policy.cli_support import BrokenFileError
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.correction import CorrectionResult, correct_steering
 from caril_policy.processor_caril import check_image
@@ -95,9 +99,11 @@ class CarilPolicy(PreTrainedPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: CarilConfig | None = None, **kwargs) -> "CarilPolicy":
         """LeRobot's loader; the config comes from :meth:`CarilConfig.from_pretrained`, which names a missing
-        path and another policy's checkpoint."""
+        path and another policy's checkpoint; a damaged local ``model.safetensors`` is a
+        :class:`~caril_policy.cli_support.BrokenFileError` naming it (:func:`check_checkpoint_weights`)."""
         if config is None:
             config = CarilConfig.from_pretrained(pretrained_name_or_path, **kwargs)
+        check_checkpoint_weights(pretrained_name_or_path)
         token = _LOADING_CHECKPOINT.set(True)
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
@@ -149,13 +155,15 @@ class CarilPolicy(PreTrainedPolicy):
         ``_mode`` / ``_temperature`` for this call (an evaluator's arm chooses how the policy acts
         without touching its config);
         ``generators`` (one per batch row) replace the policy's own correction generator, so each row
-        draws from a stream of its own. Raises ``ValueError`` for images of another shape than the
-        config's or holding NaN / inf.
+        draws from a stream of its own. The steering is bounded to what the policy was trained on (model units
+        [-1, 1], i.e. +-1/steering_scale action units). Raises ``ValueError`` naming the image feature for images
+        of another shape than the config's, holding NaN / inf, or of another dtype than float or uint8 (uint8 is
+        taken as 0-255); the pipeline's :class:`~caril_policy.processor_caril.ImageCheckStep` also refuses float
+        images outside [0, 1] before it normalises them.
         """
         if self.training:  # dropout off; eval() walks every module, so only call it when needed
             self.eval()
-        images = batch[self.image_key]
-        check_image(images, self.image_key, self.config.image_features[self.image_key].shape)
+        images = check_image(batch[self.image_key], self.image_key, self.config.image_features[self.image_key].shape)
         regression, logits = self.model(images)
         probs = (logits / (self.config.correction_temperature if temperature is None else temperature)).softmax(dim=1)
         result = correct_steering(
@@ -170,7 +178,7 @@ class CarilPolicy(PreTrainedPolicy):
             generator=self._correction_generator(regression.device) if generators is None else generators,
         )
         enabled = self.config.correction_enabled if correction is None else correction
-        steering = result.steering if enabled else regression
+        steering = (result.steering if enabled else regression).clamp(-1.0, 1.0)  # the labels' range, model units
         action = to_action_units(steering, self.config.steering_scale).unsqueeze(1)
         self.last_step = CarilStep(regression, probs, result, action)
         return action
@@ -181,6 +189,22 @@ class CarilPolicy(PreTrainedPolicy):
         if self._generator is None or self._generator.device != device:
             self._generator = torch.Generator(device=device).manual_seed(self.config.correction_seed)
         return self._generator
+
+
+def check_checkpoint_weights(pretrained_name_or_path) -> None:
+    """Refuse a local checkpoint whose ``model.safetensors`` cannot be read (truncated, not safetensors) with a
+    :class:`~caril_policy.cli_support.BrokenFileError` naming the file; reads its header only. A Hub repo id or a
+    directory without the file is left to LeRobot's loader."""
+    path = Path(pretrained_name_or_path).expanduser() / SAFETENSORS_SINGLE_FILE
+    if not path.is_file():
+        return
+    try:
+        with safe_open(path, framework="pt"):  # checks the header against the file's size
+            pass
+    except Exception as error:  # safetensors raises its own type, OSError, ...
+        raise BrokenFileError(
+            f"{path} is damaged ({error}); the checkpoint cannot be loaded: copy it again or use another checkpoint"
+        ) from None
 
 
 def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
