@@ -41,6 +41,7 @@ from caril_policy.data.metadata import DEFAULT_NUM_BINS, STORAGES, read_caril_me
 from caril_policy.data.recording import record_pending
 from caril_policy.data.shards import Staging, staging_dir_for
 from caril_policy.data.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
+from caril_policy.executor import Executor, add_executor_arguments, connect, executor_from_args
 from caril_policy.sim.world import IMAGE_SIDES, World
 
 DEFAULT_TOWNS = ("town_a", "town_b")
@@ -135,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     speed.add_argument(
         "--image-writer-threads", type=int, default=1, help="PNG-encoding threads per worker (0: inline)"
     )
+    add_executor_arguments(parser)
     return parser
 
 
@@ -305,15 +307,17 @@ def _is_complete_collection(output: Path) -> bool:
     return dataset_problem(output) is None and (output / "meta" / "caril.json").is_file()
 
 
-def _validate(args: argparse.Namespace) -> tuple[dict[str, Any], Staging]:
+def _validate(args: argparse.Namespace) -> tuple[dict[str, Any], Staging, Executor]:
+    executor = executor_from_args(args)
     config = resolve_config(args)
-    return config, check_output(args, config)
+    return config, check_output(args, config), executor
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args, (config, staging) = parse_and_validate(build_parser(), argv, _validate)
+    args, (config, staging, executor) = parse_and_validate(build_parser(), argv, _validate)
     output: Path = args.output
+    connect(executor)
 
     if args.overwrite:
         if output.exists() and any(output.iterdir()):
@@ -338,10 +342,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"collecting {len(plan['episodes'])} episodes ({what}) at "
         f"{config['image_size'][0]}x{config['image_size'][1]}, steering range "
-        f"{plan['steering_range_deg']:g} deg, {config['workers']} worker(s); staging in {staging.root}"
+        f"{plan['steering_range_deg']:g} deg, {executor.describe(config['workers'])}; staging in {staging.root}"
     )
     try:
-        recording = record_pending(plan, staging, config["workers"])
+        recording = record_pending(plan, staging, config["workers"], executor=executor)
     except KeyboardInterrupt:
         done = len(staging.finished())
         print(

@@ -1,4 +1,5 @@
-"""Recording the planned episodes into finished shards: in this process or in a pool of forked workers."""
+"""Recording the planned episodes into finished shards: in this process, in a pool of forked workers, or as
+Ray tasks (:mod:`caril_policy.executor`; each worker publishes its shard into the staging directory)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from typing import Any
 from caril_policy.data.dart import drive, episode_route, make_env
 from caril_policy.data.metadata import build_task, raw_frame, uses_video
 from caril_policy.data.shards import Staging
+from caril_policy.executor import LOCAL, Executor, run_on_ray
 from caril_policy.lerobot_patches import cache_task_index, lerobot_speedups, quiet_datasets
 
 TEST_INTERRUPT_ENV = "CARIL_COLLECT_TEST_INTERRUPT"
@@ -114,8 +116,10 @@ def _interrupt_hook() -> tuple[int, int] | None:
     return signum, int(count)
 
 
-def record_pending(plan: dict[str, Any], staging: Staging, workers: int, log=print) -> dict[str, Any]:
-    """Record every planned episode that has no finished shard yet."""
+def record_pending(
+    plan: dict[str, Any], staging: Staging, workers: int, log=print, executor: Executor = LOCAL
+) -> dict[str, Any]:
+    """Record every planned episode that has no finished shard yet (in ``workers`` processes, or on Ray)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -146,8 +150,8 @@ def record_pending(plan: dict[str, Any], staging: Staging, workers: int, log=pri
         if hook and recorded == hook[1]:
             os.kill(os.getpid(), hook[0])
 
-    workers = max(1, min(workers, len(pending)))
-    executor = None
+    workers = 1 if executor.on_ray else max(1, min(workers, len(pending)))
+    pool = None
     if workers > 1:
         # fork: the workers inherit the imported modules (a fresh interpreter needs ~8 s to import
         # lerobot). Python 3.12 warns on any fork of a process with native threads (numpy's BLAS,
@@ -158,16 +162,21 @@ def record_pending(plan: dict[str, Any], staging: Staging, workers: int, log=pri
             warnings.filterwarnings(
                 "ignore", message=r".*use of fork\(\) may lead to deadlocks", category=DeprecationWarning
             )
-            executor = ProcessPoolExecutor(
+            pool = ProcessPoolExecutor(
                 workers,
                 mp_context=multiprocessing.get_context("fork"),
                 initializer=_init_worker,
                 initargs=(plan, str(staging.root), True),
             )
-            futures = [executor.submit(_record_task, episode) for episode in pending]
+            futures = [pool.submit(_record_task, episode) for episode in pending]
     progress = tqdm(total=total, initial=len(done), desc="recording", unit="ep", dynamic_ncols=True)
     try:
-        if executor is None:
+        if executor.on_ray:
+            initargs = (plan, str(staging.root.resolve()), False)
+            run_on_ray(
+                _record_task, pending, _init_worker, initargs, executor, lambda _, info: finished(info), _episode_name
+            )
+        elif pool is None:
             _init_worker(plan, str(staging.root), in_pool=False)
             for episode in pending:
                 finished(_record_task(episode))
@@ -175,18 +184,22 @@ def record_pending(plan: dict[str, Any], staging: Staging, workers: int, log=pri
             for future in as_completed(futures):
                 finished(future.result())
     except BaseException:
-        if executor is not None:
+        if pool is not None:
             # Ctrl-C or an error: queued episodes are cancelled, the ones in progress are finished
             # and kept (the workers ignore SIGINT); a second Ctrl-C stops them at once.
             try:
-                executor.shutdown(wait=True, cancel_futures=True)
+                pool.shutdown(wait=True, cancel_futures=True)
             except BaseException:
-                for process in list(getattr(executor, "_processes", {}).values()):
+                for process in list(getattr(pool, "_processes", {}).values()):
                     process.kill()
                 raise
         raise
     finally:
         progress.close()
-    if executor is not None:
-        executor.shutdown(wait=True)
+    if pool is not None:
+        pool.shutdown(wait=True)
     return {"frames": frames, "episodes": recorded, "seconds": time.perf_counter() - started}
+
+
+def _episode_name(episode: dict[str, Any]) -> str:
+    return f"episode {episode['plan_index']} ({episode['town']} {episode['route']}, seed {episode['seed']})"

@@ -31,6 +31,7 @@ from caril_policy.evaluation.arm_names import (
 from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
 from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE
 from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
+from caril_policy.executor import add_executor_arguments, connect, executor_from_args
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.roads import TOWNS
 from caril_policy.sim.scenarios import DISTRIBUTIONS
@@ -116,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="closed-loop processes (each runs whole arm x run jobs with one torch thread; the results do not "
         "depend on it). 2 on a 2-core machine: the closed loop ~1.6x faster",
     )
+    add_executor_arguments(parser)
     parser.add_argument("--output", type=Path, default=Path("outputs/eval"), help="output directory")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output directory")
     return parser
@@ -193,6 +195,7 @@ def validate(args) -> dict:
     ):
         if value < low:
             raise UsageError(f"{name} must be at least {low}, got {value}")
+    executor = executor_from_args(args)
     if args.town not in TOWNS:
         raise UsageError(f"unknown town {args.town!r}; valid choices: {', '.join(TOWNS)}")
     try:
@@ -260,6 +263,7 @@ def validate(args) -> dict:
         "val_root": args.val_dataset,
         "offline_sets": offline_sets,
         "baselines": baselines,
+        "executor": executor,
     }
 
 
@@ -371,7 +375,9 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
         for index, run in ([(len(loaded), SHARED_RUN)] if arm_spec(arm).shared else enumerate(loaded))
     ]
     with tqdm(total=len(jobs), desc=f"closed loop {label}", unit="arm x run") as bar:
-        results = run_jobs(jobs, contexts, protocol, label, output / "trials", args.workers, bar.update)
+        results = run_jobs(
+            jobs, contexts, protocol, label, output / "trials", args.workers, bar.update, plan["executor"]
+        )
     rows = [row for new_rows, _, _ in results for row in new_rows]
     steps = [step for _, new_steps, _ in results for step in new_steps]
     kept = {key: trials for _, _, new_kept in results for key, trials in new_kept.items()}
@@ -462,6 +468,7 @@ def run(args, plan: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args, plan = parse_and_validate(build_parser(), argv, validate)
+    connect(plan["executor"])  # before any work: a Ray cluster that cannot be reached is refused at once
     outcome = run(args, plan)
     print(f"report: {args.output / 'report.md'}\nresults: {args.output / 'results.json'} ({outcome['seconds']} s)")
     return 0

@@ -4,7 +4,8 @@ A job is one arm on every condition for one training run (:func:`run_arm`). Most
 single-threaded (env stepping, the route metrics), so two workers use two cores where one process
 leaves one idle. Workers are spawned (fresh interpreters: torch ops after ``fork`` are not safe) and
 run torch on one thread each; every trial draws only from its own streams, so the results are the
-same whatever the number of workers (tested).
+same whatever the number of workers (tested). With ``--executor ray`` the same jobs run as Ray tasks
+(:mod:`caril_policy.executor`), with the same results.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 from caril_policy.evaluation.arms import ArmContext
 from caril_policy.evaluation.experiment import Protocol, run_arm
+from caril_policy.executor import LOCAL, Executor, run_on_ray
 
 
 @dataclass(frozen=True)
@@ -57,10 +59,18 @@ def run_jobs(
     logs_dir: Path,
     workers: int,
     progress,
+    executor: Executor = LOCAL,
 ) -> list:
     """Each job's :func:`run_arm` result, in the order of ``jobs``; ``progress()`` is called as each finishes.
-    ``workers`` > 1 runs them in that many spawned processes (the contexts are sent to each once); the
-    first job that fails stops the rest and raises its error."""
+    ``workers`` > 1 runs them in that many spawned processes (the contexts are sent to each once), and an
+    ``executor`` on Ray as Ray tasks; the first job that fails stops the rest and raises its error."""
+    if executor.on_ray:
+        initargs = (pickle.dumps(contexts), protocol, label, logs_dir.resolve())  # a path any worker can use
+
+        def describe(job: Job) -> str:
+            return f"the {job.arm} arm of run {job.run} (checkpoint {label})"
+
+        return run_on_ray(_run_job, jobs, _init_pool_worker, initargs, executor, lambda *_: progress(), describe)
     workers = max(1, min(workers, len(jobs)))
     if workers == 1:
         _init_worker(contexts, protocol, label, logs_dir)
