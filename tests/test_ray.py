@@ -1,0 +1,176 @@
+"""caril-eval and caril-collect on a Ray cluster that the test starts (``ray start --head`` on 127.0.0.1, 2 CPUs)
+and stops: the same bytes as the local pool, a killed worker's job retried by Ray or reported with the finished
+jobs kept for the rerun, and ``--executor ray`` refused before any work where Ray is not installed."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from caril_policy.data import collect
+from caril_policy.data.shards import staging_dir_for
+from caril_policy.executor import INSTALL, TEST_KILL_ENV
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).parents[1]
+COLLECT = [
+    "--towns", "town_a", "--routes", "straight,one_turn", "--episodes", 2, "--max-steps", 12, "--image-size", 32,
+    "--steering-range", 30, "--seed", 7, "--repo-id", "local/tiny",
+]  # fmt: skip
+EVAL = ["--arms", "caril,regression", "--conditions", "nominal", "--scenarios", 2, "--n-points", 50]
+RUN_SPECIFIC = ("command", "workers", "timing")  # the keys of caril.json that name the run, not the data
+
+
+def run(module: str, *args, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", module, *map(str, args)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=env)
+    if check:
+        assert result.returncode == 0, f"{module} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_address(tmp_path_factory):
+    """The address of a Ray head started here on 127.0.0.1 with 2 CPUs, stopped (with its workers) after."""
+    pytest.importorskip("ray", reason=f"the Ray tests need the ray extra: {INSTALL}")
+    port = free_port()
+    log = (tmp_path_factory.mktemp("ray") / "head.log").open("w")
+    head = subprocess.Popen(
+        [str(BIN / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+         "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"},
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while subprocess.run(
+            [str(BIN / "ray"), "status", f"--address=127.0.0.1:{port}"], capture_output=True
+        ).returncode:
+            assert head.poll() is None and time.monotonic() < deadline, Path(log.name).read_text()[-3000:]
+            time.sleep(2)
+        yield f"127.0.0.1:{port}"
+    finally:
+        head.terminate()  # ray start --block stops every process of the cluster when it is terminated
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait()
+        log.close()
+
+
+def same_files(a: Path, b: Path, skip: tuple[str, ...] = ()) -> list[str]:
+    """The relative paths of every file under ``a`` (but ``skip``), after checking ``b`` has the same bytes."""
+    files = sorted(p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file())
+    for name in files:
+        if name not in skip:
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    return files
+
+
+def same_dataset(a: Path, b: Path) -> None:
+    """Byte-identical data, episodes, tasks and info; the same stats (LeRobot's aggregation writes their keys in
+    an order that varies from process to process) and the same caril.json but for what names the run."""
+    same_files(a, b, skip=("meta/stats.json", "meta/caril.json"))
+    assert json.loads((a / "meta/stats.json").read_text()) == json.loads((b / "meta/stats.json").read_text())
+    caril_a, caril_b = (json.loads((root / "meta/caril.json").read_text()) for root in (a, b))
+    for caril in (caril_a, caril_b):
+        for key in RUN_SPECIFIC:
+            caril["collection"].pop(key, None)
+            caril.pop(key, None)
+    assert caril_a == caril_b
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory) -> Path:
+    """The tiny collection by the local pool (2 forked workers)."""
+    out = tmp_path_factory.mktemp("local") / "tiny"
+    assert collect.main(["--output", str(out), *map(str, COLLECT), "--workers", "2"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """One tiny training run (2 steps) on a tiny collection: what caril-eval evaluates."""
+    work = tmp_path_factory.mktemp("trained")
+    run("caril_policy.data.collect", "--output", work / "raw", "--scenarios", "train", "--episodes", 4,
+        "--max-steps", 40, "--image-size", 64, "--steering-range", 30, "--workers", 2)  # fmt: skip
+    run("caril_policy.data.prepare", "--input", work / "raw", "--output", work / "prepared", "--train-towns", "",
+        "--split-towns", "train")  # fmt: skip
+    train = subprocess.run(
+        [str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
+         f"--dataset.root={work / 'prepared' / 'train'}", f"--output_dir={work / 'train'}", "--steps=2",
+         "--save_freq=2", "--batch_size=8", "--log_freq=1"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr[-3000:]
+    return work / "train"
+
+
+def test_caril_eval_on_ray_writes_the_local_pools_bytes_and_ray_reruns_a_killed_workers_job(
+    trained, ray_address, tmp_path
+):
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    run("caril_policy.evaluation.cli", "--train-dir", trained, *EVAL, "--workers", 2, "--output", local)
+    kill = {TEST_KILL_ENV: f"1:1:{tmp_path / 'tries'}"}  # the second job's worker dies on its first try
+    run(
+        "caril_policy.evaluation.cli", "--train-dir", trained, *EVAL, "--executor", "ray", "--ray-address",
+        ray_address, "--output", on_ray, env={**os.environ, **kill},
+    )  # fmt: skip
+    assert len(list((tmp_path / "tries").iterdir())) == 1  # the hook did kill a worker, and Ray ran the job again
+    files = same_files(local, on_ray)
+    assert {"results.json", "trials.csv", "report.md"} <= set(files)
+    assert any(name.startswith("trials/") for name in files)
+
+
+def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_resume_completes(
+    collected, ray_address, tmp_path
+):
+    out = tmp_path / "tiny"
+    always = {TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"}  # the third episode's worker dies on every try
+    args = ["--output", out, *COLLECT, "--executor", "ray", "--ray-address", ray_address]
+    failed = run("caril_policy.data.collect", *args, env={**os.environ, **always}, check=False)
+    assert failed.returncode == 1, failed.stderr[-3000:]
+    assert "episode 2 (town_a one_turn" in failed.stderr and "Ray worker was lost 3 times" in failed.stderr
+    staging = staging_dir_for(out)
+    assert "finished episodes stay in" in failed.stderr and not out.exists()
+    kept = sorted(p.name for p in (staging / "shards").iterdir())
+    # Episode 2 starts when a CPU frees, so one episode at least has finished (and is kept) before it fails.
+    assert "episode-000002" not in kept and 1 <= len(kept) <= 3
+    resumed = run("caril_policy.data.collect", *args, "--resume")
+    assert f"{len(kept)} of 4 episodes already recorded, {4 - len(kept)} to go" in resumed.stdout
+    same_dataset(collected, out)
+    assert not staging.exists()
+
+
+@pytest.mark.parametrize(
+    "module, args",
+    [
+        ("caril_policy.evaluation.cli", ["--checkpoint", "none", "--output", "{out}"]),
+        ("caril_policy.data.collect", ["--output", "{out}", *COLLECT]),
+        ("caril_policy.dagger.cli", ["--checkpoint", "none", "--dataset", "none", "--output", "{out}"]),
+    ],
+)
+def test_executor_ray_without_ray_installed_is_refused_before_any_work(module, args, tmp_path):
+    """Ray's absence is simulated in a fresh interpreter: ``sys.modules["ray"] = None`` makes every
+    ``import ray`` (and ``importlib.util.find_spec("ray")``) fail as if the package were not installed."""
+    out = tmp_path / "out"
+    argv = [str(a).format(out=out) for a in args] + ["--executor", "ray"]
+    code = f"import sys; sys.modules['ray'] = None; from {module} import main; sys.exit(main({argv!r}))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert f"--executor ray needs Ray, which is not installed here: {INSTALL}" in result.stderr.splitlines()[-1]
+    assert not out.exists() and not staging_dir_for(out).exists()
