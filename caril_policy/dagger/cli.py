@@ -24,6 +24,7 @@ from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_valida
 from caril_policy.dagger.rounds import Settings
 from caril_policy.evaluation.arm_names import MC_PASSES
 from caril_policy.evaluation.handover import DEFAULT_HOLD
+from caril_policy.executor import Executor, add_executor_arguments, connect, executor_from_args
 
 DEFAULT_STRATEGIES = "bc,dagger,confidence:one_minus_max_p"
 
@@ -71,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--mc-passes", type=int, default=MC_PASSES, help="MC-dropout passes (the mc_std score)")
     parser.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the route's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the roads, evaluation scenarios and training")
+    add_executor_arguments(parser)
     return parser
 
 
@@ -104,13 +106,14 @@ def collection_noise(meta: dict, dataset: Path) -> dict:
     return collection["noise"]
 
 
-def _settings(args) -> tuple[Settings, dict]:
+def _settings(args) -> tuple[Settings, dict, Executor]:
     from caril_policy.configuration_caril import CarilConfig
     from caril_policy.dagger.strategies import parse_strategy
     from caril_policy.evaluation.cli import training_dataset_root
     from caril_policy.evaluation.conditions import CONDITIONS
     from caril_policy.sim import DISTRIBUTIONS
 
+    executor = executor_from_args(args)
     runs = _runs(args.checkpoint)
     try:
         strategies = tuple(dict.fromkeys(s.strip() for s in args.strategies.split(",") if s.strip()))
@@ -177,7 +180,7 @@ def _settings(args) -> tuple[Settings, dict]:
         seed=args.seed,
     )
     _check_output(args, settings)
-    return settings, collection_noise(meta, dataset)
+    return settings, collection_noise(meta, dataset), executor
 
 
 def _check_output(args, settings: Settings) -> None:
@@ -220,15 +223,16 @@ def main(argv: list[str] | None = None) -> int:
     from caril_policy.dagger.rounds import run_rounds
     from caril_policy.json_values import to_jsonable
 
-    args, (settings, noise) = parse_and_validate(build_parser(), argv, _settings)
+    args, (settings, noise, executor) = parse_and_validate(build_parser(), argv, _settings)
     output: Path = args.output
+    connect(executor)
     if args.overwrite and output.exists():
         shutil.rmtree(output)
     output.mkdir(parents=True, exist_ok=True)
     write_text_atomic(output / "settings.json", json.dumps(settings.to_dict(), indent=2))
     started = time.perf_counter()
     try:
-        run_rounds(settings, output, noise)
+        run_rounds(settings, output, noise, executor=executor)
     except KeyboardInterrupt:
         print(f"\ninterrupted: finished stages stay in {output}; rerun the same command with --resume", file=sys.stderr)
         return 130

@@ -34,6 +34,7 @@ import numpy as np
 from caril_policy.caril_metadata import write_text_atomic
 from caril_policy.dagger.aggregated_dataset import append, read_round_record, write_base, write_labels
 from caril_policy.dagger.strategies import Strategy, expert_visits, parse_strategy, policy_visits
+from caril_policy.executor import LOCAL, Executor, run_on_ray
 from caril_policy.json_values import to_jsonable
 
 STREAM = "dagger"  # the scenario stream of the rounds' roads (recording and evaluation have their own)
@@ -214,18 +215,54 @@ def _write_json(path: Path, value: dict) -> None:
     write_text_atomic(path, json.dumps(to_jsonable(value), indent=2))
 
 
-def run_rounds(settings: Settings, output: Path, noise: dict, log=print) -> None:
-    """Every missing stage of every run's and strategy's rounds (see the module docs)."""
+def run_rounds(settings: Settings, output: Path, noise: dict, log=print, executor: Executor = LOCAL) -> None:
+    """Every missing stage of every run's and strategy's rounds (see the module docs); on Ray, each run's
+    starting evaluation and each (run, strategy) chain of rounds is one task (a chain stays in order)."""
     if not (output / "base").exists():
         log("round 0: the training split with provenance columns ...")
         write_base(Path(settings.dataset), output / "base", "local/dagger_base")
-    for run_index, run in enumerate(settings.runs):
+    chains = [
+        (run_index, strategy)
+        for run_index in range(len(settings.runs))
+        for strategy in (None, *settings.strategies)  # None: the starting checkpoint's evaluation
+    ]
+    if executor.on_ray:
+        initargs = (settings, output.resolve(), noise)  # a path any worker can use
+        run_on_ray(_run_chain, chains, _init_chains, initargs, executor, lambda *_: None, _chain_name(settings))
+        return
+    _init_chains(settings, output, noise, log)
+    for chain in chains:
+        _run_chain(chain)
+
+
+_CHAINS: dict = {}  # what a process runs chains with: settings, output, noise, log
+
+
+def _init_chains(settings: Settings, output: Path, noise: dict, log=print) -> None:
+    _CHAINS.update(settings=settings, output=output, noise=noise, log=log)
+
+
+def _chain_name(settings: Settings):
+    def name(chain: tuple[int, str | None]) -> str:
+        run_index, strategy = chain
+        run = settings.runs[run_index][0]
+        return f"{run}'s starting evaluation" if strategy is None else f"the {strategy} rounds of {run}"
+
+    return name
+
+
+def _run_chain(chain: tuple[int, str | None]) -> None:
+    """A run's starting evaluation (``strategy`` None) or all rounds of one strategy from a run, in order."""
+    run_index, strategy = chain
+    settings, output, noise, log = (_CHAINS[key] for key in ("settings", "output", "noise", "log"))
+    run = settings.runs[run_index]
+    if strategy is None:
         if not (output / run[0] / "initial_eval.json").exists():
             log(f"{run[0]}: evaluating the starting checkpoint on {settings.eval_scenarios} scenarios ...")
             _write_json(output / run[0] / "initial_eval.json", evaluate(settings, run[1], run_index))
-        for strategy in settings.strategies:
-            for r in range(1, settings.rounds + 1):
-                _run_round(settings, output, noise, (run_index, run), strategy, r, log)
+        return
+    for r in range(1, settings.rounds + 1):
+        _run_round(settings, output, noise, (run_index, run), strategy, r, log)
 
 
 def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name: str, r: int, log) -> None:
