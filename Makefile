@@ -14,6 +14,8 @@ DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handove
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
 DEMO_WORKERS ?= 2
+# Where caril-collect, caril-eval and caril-dagger run their jobs, e.g. "--executor ray --ray-address auto" (docs/ray.md).
+DEMO_EXECUTOR ?=
 # make dagger: data aggregation from the demo's training runs (bc, dagger and confidence strategies).
 DAGGER_STRATEGIES ?= bc,dagger,confidence:one_minus_max_p,confidence:mc_std
 DAGGER_ROUNDS ?= 2
@@ -39,7 +41,7 @@ $(STAMP): pyproject.toml
 	$(MAKE) --no-print-directory system-deps && \
 	$(PYTHON) -m venv $(VENV) && \
 	$(BIN)/python -m pip install --upgrade pip && \
-	$(BIN)/python -m pip install -e ".[dev,viz]" && \
+	$(BIN)/python -m pip install -e ".[dev,viz,ray]" && \
 	echo $$(( $$(date +%s) - start )) > $(STAMP)  # the install's seconds, for the demo's timing.json
 
 # FFmpeg's shared libraries let torchcodec decode video datasets (and silence its traceback on import).
@@ -58,13 +60,13 @@ system-deps:
 demo: $(STAMP)
 	@mkdir -p $(DEMO_DIR); t0=$$(date +%s); \
 	$(BIN)/caril-collect --output $(DEMO_DIR)/raw --scenarios train --episodes $(DEMO_EPISODES) --steering-range 30 \
-		--workers 2 --overwrite \
+		--workers 2 --overwrite $(DEMO_EXECUTOR) \
 	&& $(BIN)/caril-collect --output $(DEMO_DIR)/val --scenarios train --seed 1 --episodes 16 --steering-range 30 \
-		--workers 2 --overwrite \
+		--workers 2 --overwrite $(DEMO_EXECUTOR) \
 	&& $(BIN)/caril-collect --output $(DEMO_DIR)/shifted_held_out --scenarios held_out --seed 2 --episodes 16 \
-		--steering-range 30 --workers 2 --overwrite \
+		--steering-range 30 --workers 2 --overwrite $(DEMO_EXECUTOR) \
 	&& $(BIN)/caril-collect --output $(DEMO_DIR)/shifted_dusk --scenarios train --palette dusk --seed 3 --episodes 16 \
-		--steering-range 30 --workers 2 --overwrite \
+		--steering-range 30 --workers 2 --overwrite $(DEMO_EXECUTOR) \
 	&& t1=$$(date +%s) \
 	&& $(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --train-towns '' --split-towns train \
 		--overwrite \
@@ -83,7 +85,7 @@ demo: $(STAMP)
 		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
 		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) \
 		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --n-points $(DEMO_POINTS) \
-		--workers $(DEMO_WORKERS) --output $(DEMO_DIR)/eval --overwrite \
+		--workers $(DEMO_WORKERS) --output $(DEMO_DIR)/eval --overwrite $(DEMO_EXECUTOR) \
 	&& t4=$$(date +%s) \
 	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
 		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$((t4-t3)) $$((t4-t0)) \
@@ -98,7 +100,7 @@ dagger: $(STAMP)
 		--dataset $(DEMO_DIR)/prepared/train \
 		--val-dataset $(DEMO_DIR)/val --output $(DEMO_DIR)/dagger --strategies $(DAGGER_STRATEGIES) \
 		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
-		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite
+		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite $(DEMO_EXECUTOR)
 
 # The bigger experiment (5 runs, 100 scenarios per condition, every arm, the regression_only configuration).
 experiment:

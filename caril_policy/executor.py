@@ -98,7 +98,7 @@ def connect(executor: Executor) -> None:
     if ray.is_initialized():
         return
     forwarded = {name: value for name, value in os.environ.items() if name.startswith("CARIL_")}
-    local = {"include_dashboard": False, "_node_ip_address": "127.0.0.1"} if executor.address is None else {}
+    local = {"include_dashboard": False} if executor.address is None else {}
     try:
         ray.init(address=executor.address, runtime_env={"env_vars": forwarded} if forwarded else None, **local)
     except ConnectionError as error:

@@ -44,31 +44,37 @@ def free_port() -> int:
 
 @pytest.fixture(scope="module")
 def ray_address(tmp_path_factory):
-    """The address of a Ray head started here on 127.0.0.1 with 2 CPUs, stopped (with its workers) after."""
+    """The address of a Ray head started here with 2 CPUs, stopped (with its workers) after. Ray replaces
+    127.0.0.1 by the machine's address unless it is told this is no cluster (its setting for laptops,
+    ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``): then the head, its workers and the commands' drivers listen on
+    127.0.0.1 only. Every port is a free one, not Ray's fixed defaults."""
     pytest.importorskip("ray", reason=f"the Ray tests need the ray extra: {INSTALL}")
-    port = free_port()
+    port, client, agent = (free_port() for _ in range(3))
     log = (tmp_path_factory.mktemp("ray") / "head.log").open("w")
-    head = subprocess.Popen(
-        [str(BIN / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
-         "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
-        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"},
-    )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 120
-        while subprocess.run(
-            [str(BIN / "ray"), "status", f"--address=127.0.0.1:{port}"], capture_output=True
-        ).returncode:
-            assert head.poll() is None and time.monotonic() < deadline, Path(log.name).read_text()[-3000:]
-            time.sleep(2)
-        yield f"127.0.0.1:{port}"
-    finally:
-        head.terminate()  # ray start --block stops every process of the cluster when it is terminated
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # for the head and every command run here
+        patch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+        head = subprocess.Popen(
+            [str(BIN / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+             f"--ray-client-server-port={client}", f"--dashboard-agent-listen-port={agent}", "--num-cpus=2",
+             "--include-dashboard=false", "--disable-usage-stats"],
+            stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
         try:
-            head.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            head.kill()
-            head.wait()
-        log.close()
+            deadline = time.monotonic() + 120
+            status = [str(BIN / "ray"), "status", f"--address=127.0.0.1:{port}"]
+            while subprocess.run(status, capture_output=True).returncode:
+                assert head.poll() is None and time.monotonic() < deadline, Path(log.name).read_text()[-3000:]
+                time.sleep(2)
+            yield f"127.0.0.1:{port}"
+        finally:
+            head.terminate()  # ray start --block stops every process of the cluster when it is terminated
+            try:
+                head.wait(timeout=90)
+            except subprocess.TimeoutExpired:
+                head.kill()
+                head.wait()
+            log.close()
 
 
 def same_files(a: Path, b: Path, skip: tuple[str, ...] = ()) -> list[str]:
