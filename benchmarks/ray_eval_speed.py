@@ -56,6 +56,12 @@ def trained_run(work: Path, episodes: int, steps: int) -> Path:
     return work / "train"
 
 
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def closed_loop_seconds(log: str) -> float:
     """tqdm's elapsed time on the closed-loop bar's last update, e.g. ``4/4 [01:02<00:00``."""
     found = re.findall(r"closed loop [^|]*\|[^|]*\| (\d+)/\1 \[(?:(\d+):)?(\d+):(\d+)<", log)
@@ -72,19 +78,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=8, help="recorded episodes for the trained run")
     parser.add_argument("--steps", type=int, default=20, help="training steps")
+    parser.add_argument("--train-dir", type=Path, default=None, help="an existing lerobot-train output_dir to use")
     parser.add_argument("--work", type=Path, default=None, help="keep the files here (default: a temporary dir)")
     args = parser.parse_args()
 
     work = args.work or Path(tempfile.mkdtemp(prefix="ray_eval_speed_"))
     print(machine())
-    train = trained_run(work, args.episodes, args.steps)
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    train = args.train_dir or trained_run(work, args.episodes, args.steps)
+    port, client, agent = (free_port() for _ in range(3))
     address = f"127.0.0.1:{port}"
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # a one-machine Ray: everything on 127.0.0.1
     started = time.perf_counter()
     head = subprocess.Popen(
         [str(BIN / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+         f"--ray-client-server-port={client}", f"--dashboard-agent-listen-port={agent}",
          f"--num-cpus={args.workers}", "--include-dashboard=false", "--disable-usage-stats"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
@@ -113,7 +120,7 @@ def main() -> None:
             print(f"{name}: {'byte-identical' if same else 'DIFFERENT'} on both executors")
     finally:
         head.terminate()
-        head.wait(timeout=60)
+        head.wait(timeout=90)
     print("\n| executor | jobs | wall s | closed loop s | s per job |\n|---|---|---|---|---|")
     mean = {mode: [sum(x) / len(x) for x in zip(*values, strict=True)] for mode, values in rows.items()}
     for mode, (wall, loop) in mean.items():

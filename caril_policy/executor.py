@@ -19,6 +19,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import signal
+import socket
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -89,22 +90,37 @@ def ray_installed() -> bool:
 
 def connect(executor: Executor) -> None:
     """Connect this process to Ray if ``executor`` runs there and it is not connected yet: the commands call
-    it before any work, so that a cluster that cannot be reached is refused at once. The connection lasts
-    until the process ends (Ray closes it then, and stops a Ray it started for the run)."""
+    it last in their validation, so that a cluster that cannot be reached is refused before any work. The
+    connection lasts until the process ends (Ray closes it then, and stops a Ray it started for the run)."""
     if not executor.on_ray:
         return
     import ray
 
     if ray.is_initialized():
         return
+    if executor.address is not None:
+        problem = _unreachable(executor.address)
+        if problem:
+            raise UsageError(f"--ray-address {executor.address}: {problem}; start a cluster with `ray start --head`")
     forwarded = {name: value for name, value in os.environ.items() if name.startswith("CARIL_")}
     local = {"include_dashboard": False} if executor.address is None else {}
+    ray.init(address=executor.address, runtime_env={"env_vars": forwarded} if forwarded else None, **local)
+
+
+def _unreachable(address: str) -> str | None:
+    """Why the cluster at ``address`` cannot be reached, or None (Ray itself would wait minutes for it)."""
+    from ray._private.services import canonicalize_bootstrap_address
+
     try:
-        ray.init(address=executor.address, runtime_env={"env_vars": forwarded} if forwarded else None, **local)
-    except ConnectionError as error:
-        raise UsageError(
-            f"--ray-address {executor.address}: no Ray cluster reachable ({error}); start one with `ray start --head`"
-        ) from error
+        resolved = canonicalize_bootstrap_address(address)  # "auto": the cluster this machine joined
+    except (ConnectionError, ValueError) as error:
+        return str(error).strip().splitlines()[0]
+    host, _, port = (resolved or "").rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except (OSError, ValueError) as error:
+        return f"no Ray cluster answers at {resolved} ({getattr(error, 'strerror', None) or error})"
+    return None
 
 
 _INITIALIZED: dict = {}  # a Ray worker process's: the run whose initializer it ran
@@ -149,8 +165,8 @@ def run_on_ray(
 ) -> list:
     """``function(item)`` for every item as a Ray task (one CPU each), after ``initializer(*initargs)`` in
     its worker; the results in the order of ``items``. ``on_result(item, result)`` is called as each
-    finishes. The first job that fails stops the rest (queued ones are cancelled) and is raised, named
-    by ``describe(item)``."""
+    finishes. The first job that fails stops the rest (Ray cancels them: queued ones do not start, running
+    ones are interrupted) and is raised, named by ``describe(item)``."""
     import ray
 
     connect(executor)

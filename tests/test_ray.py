@@ -162,6 +162,28 @@ def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_res
     assert not staging.exists()
 
 
+def test_caril_dagger_on_ray_runs_its_chains_side_by_side_with_the_local_runs_results(trained, ray_address, tmp_path):
+    dagger = [
+        "--checkpoint", trained, "--dataset", trained.parent / "prepared" / "train", "--strategies", "bc,dagger",
+        "--rounds", 1, "--labels-per-round", 20, "--scenarios-per-round", 1, "--steps-per-round", 2,
+        "--eval-scenarios", 2, "--max-steps", 30,
+    ]  # fmt: skip
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    run("caril_policy.dagger.cli", *dagger, "--output", local)
+    run("caril_policy.dagger.cli", *dagger, "--output", on_ray, "--executor", "ray", "--ray-address", ray_address)
+    results = [json.loads((out / "results.json").read_text()) for out in (local, on_ray)]
+    for result in results:
+        assert result.pop("timing")["invocations"] == 1
+    assert results[0] == results[1]
+    evaluations = sorted(p.relative_to(local).as_posix() for p in local.rglob("*eval.json"))
+    assert len(evaluations) == 3  # the start and one round of each strategy
+    for name in evaluations:
+        assert (local / name).read_bytes() == (on_ray / name).read_bytes(), name
+    for strategy in ("bc", "dagger"):  # the labelled frames, as LeRobot wrote them
+        labels = Path("train") / strategy / "round_1" / "labels"
+        same_files(local / labels, on_ray / labels, skip=("meta/stats.json",))
+
+
 @pytest.mark.parametrize(
     "module, args",
     [
@@ -179,4 +201,14 @@ def test_executor_ray_without_ray_installed_is_refused_before_any_work(module, a
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 2, result.stderr[-2000:]
     assert f"--executor ray needs Ray, which is not installed here: {INSTALL}" in result.stderr.splitlines()[-1]
+    assert not out.exists() and not staging_dir_for(out).exists()
+
+
+def test_a_ray_address_without_a_cluster_is_refused_before_any_work(tmp_path, capsys):
+    pytest.importorskip("ray", reason=f"the Ray tests need the ray extra: {INSTALL}")
+    out, address = tmp_path / "tiny", f"127.0.0.1:{free_port()}"
+    with pytest.raises(SystemExit) as refused:
+        collect.main(["--output", str(out), *map(str, COLLECT), "--executor", "ray", "--ray-address", address])
+    assert refused.value.code == 2
+    assert f"--ray-address {address}: no Ray cluster answers at" in capsys.readouterr().err
     assert not out.exists() and not staging_dir_for(out).exists()

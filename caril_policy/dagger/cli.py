@@ -180,7 +180,9 @@ def _settings(args) -> tuple[Settings, dict, Executor]:
         seed=args.seed,
     )
     _check_output(args, settings)
-    return settings, collection_noise(meta, dataset), executor
+    noise = collection_noise(meta, dataset)
+    connect(executor)
+    return settings, noise, executor
 
 
 def _check_output(args, settings: Settings) -> None:
@@ -225,7 +227,6 @@ def main(argv: list[str] | None = None) -> int:
 
     args, (settings, noise, executor) = parse_and_validate(build_parser(), argv, _settings)
     output: Path = args.output
-    connect(executor)
     if args.overwrite and output.exists():
         shutil.rmtree(output)
     output.mkdir(parents=True, exist_ok=True)

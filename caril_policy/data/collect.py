@@ -310,14 +310,15 @@ def _is_complete_collection(output: Path) -> bool:
 def _validate(args: argparse.Namespace) -> tuple[dict[str, Any], Staging, Executor]:
     executor = executor_from_args(args)
     config = resolve_config(args)
-    return config, check_output(args, config), executor
+    staging = check_output(args, config)
+    connect(executor)
+    return config, staging, executor
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args, (config, staging, executor) = parse_and_validate(build_parser(), argv, _validate)
     output: Path = args.output
-    connect(executor)
 
     if args.overwrite:
         if output.exists() and any(output.iterdir()):

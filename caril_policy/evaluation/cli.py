@@ -256,6 +256,7 @@ def validate(args) -> dict:
     for name, root in {"--val-dataset": args.val_dataset, **offline_sets}.items():
         if root is not None and not (root / "meta" / "info.json").is_file():
             raise UsageError(f"{name}: no LeRobot dataset at {root}")
+    connect(executor)
     return {
         "runs": runs,
         "protocol": protocol,
@@ -468,7 +469,6 @@ def run(args, plan: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args, plan = parse_and_validate(build_parser(), argv, validate)
-    connect(plan["executor"])  # before any work: a Ray cluster that cannot be reached is refused at once
     outcome = run(args, plan)
     print(f"report: {args.output / 'report.md'}\nresults: {args.output / 'results.json'} ({outcome['seconds']} s)")
     return 0
