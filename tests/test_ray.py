@@ -17,6 +17,7 @@ import pytest
 from caril_policy.data import collect
 from caril_policy.data.shards import staging_dir_for
 from caril_policy.executor import INSTALL, TEST_KILL_ENV
+from tests.test_data_support import read_table
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
@@ -177,11 +178,12 @@ def test_caril_dagger_on_ray_runs_its_chains_side_by_side_with_the_local_runs_re
     assert results[0] == results[1]
     evaluations = sorted(p.relative_to(local).as_posix() for p in local.rglob("*eval.json"))
     assert len(evaluations) == 3  # the start and one round of each strategy
-    for name in evaluations:
-        assert (local / name).read_bytes() == (on_ray / name).read_bytes(), name
-    for strategy in ("bc", "dagger"):  # the labelled frames, as LeRobot wrote them
+    for name in evaluations:  # the same bytes but for the output directory in the checkpoints' paths
+        assert (local / name).read_text().replace(str(local), str(on_ray)) == (on_ray / name).read_text(), name
+    for strategy in ("bc", "dagger"):  # the same labelled frames
         labels = Path("train") / strategy / "round_1" / "labels"
-        same_files(local / labels, on_ray / labels, skip=("meta/stats.json",))
+        assert read_table(local / labels).to_pydict() == read_table(on_ray / labels).to_pydict()
+        assert (local / labels / "meta/info.json").read_bytes() == (on_ray / labels / "meta/info.json").read_bytes()
 
 
 @pytest.mark.parametrize(
