@@ -180,9 +180,9 @@ def test_caril_dagger_on_ray_runs_its_chains_side_by_side_with_the_local_runs_re
     assert len(evaluations) == 3  # the start and one round of each strategy
     for name in evaluations:  # the same bytes but for the output directory in the checkpoints' paths
         assert (local / name).read_text().replace(str(local), str(on_ray)) == (on_ray / name).read_text(), name
-    for strategy in ("bc", "dagger"):  # the same labelled frames
+    for strategy in ("bc", "dagger"):  # the same labelled frames (the files differ in datasets' random fingerprint)
         labels = Path("train") / strategy / "round_1" / "labels"
-        assert read_table(local / labels).to_pydict() == read_table(on_ray / labels).to_pydict()
+        assert read_table(local / labels).to_pandas().equals(read_table(on_ray / labels).to_pandas())
         assert (local / labels / "meta/info.json").read_bytes() == (on_ray / labels / "meta/info.json").read_bytes()
 
 
