@@ -114,7 +114,7 @@ experiment-dagger:
 # Regenerate the README's headline results and docs/results/ from the demo's and the experiment's outputs
 # (copied into their committed records docs/results/<run>/), or from those records alone.
 readme: $(STAMP)
-	$(BIN)/python -m caril_policy.evaluation.readme --readme README.md \
+	$(BIN)/python -m caril_policy.evaluation.reporting.readme --readme README.md \
 		$(foreach run,demo experiment,$(if $(wildcard outputs/$(run)/eval/results.json),--run $(run)=outputs/$(run)))
 
 lint: $(STAMP)

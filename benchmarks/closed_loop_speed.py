@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from untrained_policy import untrained_policy
 
-from caril_policy.evaluation.arms import ARMS, ArmContext, LoadedPolicy
-from caril_policy.evaluation.experiment import stream_seed, trial_metrics
-from caril_policy.evaluation.rollout import run_trials
+from caril_policy.evaluation.closed_loop.arms import ARMS, ArmContext, LoadedPolicy
+from caril_policy.evaluation.closed_loop.experiment import stream_seed, trial_metrics
+from caril_policy.evaluation.closed_loop.rollout import run_trials
 from caril_policy.sim import CarilDrivingEnv, World, paper_scenarios
 
 CASES = (("pilotnet", 64), ("resnet18", 64), ("resnet18", 160))

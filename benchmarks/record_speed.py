@@ -40,7 +40,7 @@ def machine() -> str:
 
 
 def bare_loop(config: dict, plan: dict) -> tuple[int, float]:
-    from caril_policy.data.dart import drive, episode_route, make_env
+    from caril_policy.data.collect.dart import drive, episode_route, make_env
 
     envs = {}
     frames = 0
@@ -67,10 +67,10 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
 
-    from caril_policy.data import collect
-    from caril_policy.data.collection_plan import new_plan
+    from caril_policy.data.collect import cli as collect
+    from caril_policy.data.collect.collection_plan import new_plan
+    from caril_policy.data.collect.shards import Staging
     from caril_policy.data.metadata import read_caril_metadata
-    from caril_policy.data.shards import Staging
 
     common = [
         "--towns", args.towns, "--routes", args.routes, "--episodes", str(args.episodes),

@@ -151,9 +151,9 @@ def _console_script(prog: str, module: str, output_flags: Sequence[str] = ("--ou
 
 
 # The console scripts of pyproject.toml.
-caril_collect = _console_script("caril-collect", "caril_policy.data.collect")
-caril_prepare = _console_script("caril-prepare", "caril_policy.data.prepare")
+caril_collect = _console_script("caril-collect", "caril_policy.data.collect.cli")
+caril_prepare = _console_script("caril-prepare", "caril_policy.data.prepare.cli")
 caril_eval = _console_script("caril-eval", "caril_policy.evaluation.cli")
-caril_hub = _console_script("caril-hub", "caril_policy.data.hub", ("--output", "--root"))
-caril_calibrate = _console_script("caril-calibrate", "caril_policy.evaluation.calibrate", ("--checkpoint",))
+caril_hub = _console_script("caril-hub", "caril_policy.data.hub.cli", ("--output", "--root"))
+caril_calibrate = _console_script("caril-calibrate", "caril_policy.evaluation.offline.calibrate", ("--checkpoint",))
 caril_dagger = _console_script("caril-dagger", "caril_policy.dagger.cli")

@@ -18,7 +18,7 @@ from caril_policy.dagger.rounds import TEST_INTERRUPT_ENV
 from caril_policy.dagger.strategies import parse_strategy
 from caril_policy.data.lerobot_io import data_files, read_columns
 from caril_policy.data.metadata import DAGGER_EXPERT_KEY, DAGGER_ROUND_KEY, DAGGER_SCORE_KEY
-from caril_policy.evaluation.readme import dagger_page, store_records
+from caril_policy.evaluation.reporting.readme import dagger_page, store_records
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]

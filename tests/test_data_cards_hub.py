@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from caril_policy.data import hub, prepare
-from caril_policy.data.cards import card_kwargs, render_dataset_card
+from caril_policy.data.hub import cli as hub
+from caril_policy.data.hub.cards import card_kwargs, render_dataset_card
 from caril_policy.data.metadata import read_caril_metadata
+from caril_policy.data.prepare import cli as prepare
 from tests.test_data_support import SCALE, write_raw_dataset
 
 

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
 
-from caril_policy.data import collect, prepare
-from caril_policy.data.cards import render_dataset_card
+from caril_policy.data.collect import cli as collect
+from caril_policy.data.collect.recording import TEST_INTERRUPT_ENV
+from caril_policy.data.collect.shards import staging_dir_for
+from caril_policy.data.hub.cards import render_dataset_card
 from caril_policy.data.metadata import (
     ACTION_KEY,
     EXECUTED_ACTION_KEY,
@@ -26,8 +28,7 @@ from caril_policy.data.metadata import (
     parse_task,
     read_caril_metadata,
 )
-from caril_policy.data.recording import TEST_INTERRUPT_ENV
-from caril_policy.data.shards import staging_dir_for
+from caril_policy.data.prepare import cli as prepare
 from caril_policy.sim import CarilDrivingEnv, World, draw_scenario
 from caril_policy.sim.roads import town_route
 from tests.test_data_support import decode_png, read_table
@@ -188,7 +189,7 @@ def test_no_noise_executes_the_expert(tmp_path):
 def test_hard_kill_keeps_finished_episodes_and_resume_completes(collected, tmp_path):
     out = tmp_path / "killed"
     env = {**os.environ, TEST_INTERRUPT_ENV: "KILL:3"}
-    command = [sys.executable, "-m", "caril_policy.data.collect", "--output", str(out), *BASE, "--workers", "2"]
+    command = [sys.executable, "-m", "caril_policy.data.collect.cli", "--output", str(out), *BASE, "--workers", "2"]
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == -9, result.stderr[-2000:]
     staging = staging_dir_for(out)

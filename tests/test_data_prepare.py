@@ -10,7 +10,6 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
 
-from caril_policy.data import prepare
 from caril_policy.data.metadata import (
     ACTION_KEY,
     EXECUTED_ACTION_KEY,
@@ -22,6 +21,7 @@ from caril_policy.data.metadata import (
     parse_task,
     read_caril_metadata,
 )
+from caril_policy.data.prepare import cli as prepare
 from caril_policy.steering import bin_edges, mirror_bin, steering_labels
 from tests.test_data_support import RANGE_RAD, SCALE, decode_png, frame_image, read_table, write_raw_dataset
 

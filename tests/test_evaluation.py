@@ -5,8 +5,9 @@ import pandas as pd
 import pytest
 import torch
 
-from caril_policy.evaluation.arms import ARMS, ArmContext, LoadedPolicy
-from caril_policy.evaluation.experiment import (
+from caril_policy.evaluation.analysis.statistics import wilson_interval
+from caril_policy.evaluation.closed_loop.arms import ARMS, ArmContext, LoadedPolicy
+from caril_policy.evaluation.closed_loop.experiment import (
     DRIVING_METRICS,
     HANDOVER_METRICS,
     arm_statistics,
@@ -15,14 +16,13 @@ from caril_policy.evaluation.experiment import (
     summarize,
     trial_metrics,
 )
-from caril_policy.evaluation.rollout import run_trials
-from caril_policy.evaluation.route_metrics import (
+from caril_policy.evaluation.closed_loop.rollout import run_trials
+from caril_policy.evaluation.closed_loop.route_metrics import (
     SHAPE_METRICS,
     resample_by_arc_length,
     route_similarity,
     trim_at_goal,
 )
-from caril_policy.evaluation.statistics import wilson_interval
 from caril_policy.sim import World, draw_scenarios, paper_scenarios
 from tests.synthetic import pilotnet_policy
 
@@ -164,6 +164,6 @@ def test_trial_metrics_of_a_departure(steering_policy):
 
 
 def test_the_parsers_arm_names_are_the_arm_table():
-    from caril_policy.evaluation.arm_names import ARM_NAMES
+    from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES
 
     assert tuple(ARMS) == ARM_NAMES

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from caril_policy.evaluation.arms import DIAGNOSTICS, ArmContext, LoadedPolicy, arm_spec
-from caril_policy.evaluation.handover import HandoverArm, handover_metrics, threshold_for_rate
-from caril_policy.evaluation.rollout import run_trials
+from caril_policy.evaluation.closed_loop.arms import DIAGNOSTICS, ArmContext, LoadedPolicy, arm_spec
+from caril_policy.evaluation.closed_loop.handover import HandoverArm, handover_metrics, threshold_for_rate
+from caril_policy.evaluation.closed_loop.rollout import run_trials
 from caril_policy.sim import World, paper_scenarios
 from tests.synthetic import pilotnet_policy
 

@@ -14,11 +14,11 @@ import pandas as pd
 import pytest
 
 from caril_policy import cli_support
-from caril_policy.data import prepare
+from caril_policy.data.prepare import cli as prepare
 from caril_policy.evaluation import cli as eval_cli
-from caril_policy.evaluation import readme as readme_cli
-from caril_policy.evaluation.arms import ARMS, ArmSpec
-from caril_policy.evaluation.rollout import STEP_COLUMNS
+from caril_policy.evaluation.closed_loop.arms import ARMS, ArmSpec
+from caril_policy.evaluation.closed_loop.rollout import STEP_COLUMNS
+from caril_policy.evaluation.reporting import readme as readme_cli
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from caril_policy.evaluation.readme import RESULTS, generated
+from caril_policy.evaluation.reporting.readme import RESULTS, generated
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

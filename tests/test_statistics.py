@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caril_policy.evaluation.statistics import (
+from caril_policy.evaluation.analysis.statistics import (
     exact_mcnemar,
     hierarchical_bootstrap,
     paired_departures,

@@ -5,7 +5,12 @@ import pandas as pd
 import pytest
 import torch
 
-from caril_policy.evaluation.uncertainty_quality import calibration, detection, failure_prediction, risk_coverage
+from caril_policy.evaluation.offline.uncertainty_quality import (
+    calibration,
+    detection,
+    failure_prediction,
+    risk_coverage,
+)
 from caril_policy.uncertainty import fit_temperature, mc_dropout
 from tests.synthetic import pilotnet_policy
 

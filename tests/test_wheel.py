@@ -68,7 +68,7 @@ def venv(wheel, tmp_path_factory) -> Path:
 
 def test_the_wheel_ships_the_code_and_the_card_template(wheel):
     names = zipfile.ZipFile(wheel).namelist()
-    assert "caril_policy/data/caril_dataset_card.md" in names
+    assert "caril_policy/data/hub/caril_dataset_card.md" in names
     assert "lerobot_policy_caril/__init__.py" in names
     assert not [n for n in names if n.startswith(("tests/", "benchmarks/", "configs/"))]
 

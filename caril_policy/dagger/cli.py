@@ -22,8 +22,8 @@ from pathlib import Path
 from caril_policy.caril_metadata import read_caril_metadata
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
 from caril_policy.dagger.rounds import Settings
-from caril_policy.evaluation.arm_names import MC_PASSES
-from caril_policy.evaluation.handover import DEFAULT_HOLD
+from caril_policy.evaluation.closed_loop.arm_names import MC_PASSES
+from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD
 
 DEFAULT_STRATEGIES = "bc,dagger,confidence:one_minus_max_p"
 
@@ -108,7 +108,7 @@ def _settings(args) -> tuple[Settings, dict]:
     from caril_policy.configuration_caril import CarilConfig
     from caril_policy.dagger.strategies import parse_strategy
     from caril_policy.evaluation.cli import training_dataset_root
-    from caril_policy.evaluation.conditions import CONDITIONS
+    from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
     from caril_policy.sim import DISTRIBUTIONS
 
     runs = _runs(args.checkpoint)

@@ -107,7 +107,7 @@ def _interrupt(strategy: str, round_index: int, stage: str) -> None:
 
 def _stream_seeds(scenarios, run_index: int) -> list[int]:
     """The CARIL arm's trial streams, as caril-eval draws them for training run ``run_index``."""
-    from caril_policy.evaluation.experiment import stream_seed
+    from caril_policy.evaluation.closed_loop.experiment import stream_seed
 
     return [stream_seed(s, EVAL_ARM, run_index) for s in scenarios]
 
@@ -116,8 +116,8 @@ def visit_and_choose(
     settings: Settings, strategy: Strategy, loaded, scenarios, noise: dict, round_index: int, run_index: int
 ):
     """Drive the round's roads as ``strategy`` says; the visited frames, the chosen ones and a summary."""
-    from caril_policy.evaluation.arms import CarilArm
-    from caril_policy.evaluation.handover import HandoverArm, threshold_for_rate
+    from caril_policy.evaluation.closed_loop.arms import CarilArm
+    from caril_policy.evaluation.closed_loop.handover import HandoverArm, threshold_for_rate
 
     world = _world(loaded, settings)
     threshold = None
@@ -148,7 +148,7 @@ def visit_and_choose(
 def _validation_scores(settings: Settings, loaded) -> dict:
     from lerobot.datasets import LeRobotDataset
 
-    from caril_policy.evaluation.uncertainty_quality import predict_frames
+    from caril_policy.evaluation.offline.uncertainty_quality import predict_frames
 
     root = Path(settings.val_dataset)
     return predict_frames(loaded, LeRobotDataset(repo_id=f"local/{root.name}", root=root), settings.mc_passes)
@@ -185,10 +185,10 @@ def train_round(settings: Settings, previous: str, dataset: Path, output: Path, 
 
 def evaluate(settings: Settings, checkpoint: str, run_index: int) -> dict:
     """Departures of the CARIL arm on the evaluation condition's scenarios (the same for every checkpoint)."""
-    from caril_policy.evaluation.arms import CarilArm, load_policy
-    from caril_policy.evaluation.conditions import CONDITIONS
-    from caril_policy.evaluation.rollout import run_trials
-    from caril_policy.evaluation.statistics import wilson_interval
+    from caril_policy.evaluation.analysis.statistics import wilson_interval
+    from caril_policy.evaluation.closed_loop.arms import CarilArm, load_policy
+    from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
+    from caril_policy.evaluation.closed_loop.rollout import run_trials
     from caril_policy.sim import draw_scenarios
 
     loaded = load_policy(checkpoint)
@@ -230,7 +230,7 @@ def run_rounds(settings: Settings, output: Path, noise: dict, log=print) -> None
 
 def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name: str, r: int, log) -> None:
     """The missing stages of round ``r`` of strategy ``name`` from a run's checkpoint."""
-    from caril_policy.evaluation.arms import load_policy
+    from caril_policy.evaluation.closed_loop.arms import load_policy
 
     run_index, run = indexed_run
     here = round_dir(output, run[0], name, r)

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from caril_policy.cli_support import UsageError, parse_and_validate
-from caril_policy.evaluation.arm_names import (
+from caril_policy.evaluation.closed_loop.arm_names import (
     ARM_NAMES,
     DEFAULT_ARMS,
     HANDOVER,
@@ -28,9 +28,9 @@ from caril_policy.evaluation.arm_names import (
     SHARED_RUN,
     handover_name,
 )
-from caril_policy.evaluation.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
-from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE
-from caril_policy.evaluation.route_metrics import DEFAULT_POINTS
+from caril_policy.evaluation.closed_loop.conditions import CONDITIONS, DEFAULT_CONDITIONS, check_conditions
+from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE
+from caril_policy.evaluation.closed_loop.route_metrics import DEFAULT_POINTS
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.roads import TOWNS
 from caril_policy.sim.scenarios import DISTRIBUTIONS
@@ -182,8 +182,8 @@ def training_dataset_root(checkpoint: str) -> Path | None:
 def validate(args) -> dict:
     """Everything the run needs, checked before any work starts."""
     from caril_policy.configuration_caril import CarilConfig
-    from caril_policy.evaluation.arms import check_arms
-    from caril_policy.evaluation.experiment import Protocol
+    from caril_policy.evaluation.closed_loop.arms import check_arms
+    from caril_policy.evaluation.closed_loop.experiment import Protocol
 
     for name, value, low in (
         ("--trials", args.trials, 1),
@@ -314,12 +314,12 @@ def evaluate_checkpoint(label: str, plan: dict, args, output: Path, keep: bool) 
     import pandas as pd
     from tqdm import tqdm
 
-    from caril_policy.evaluation.arms import ArmContext, arm_spec, load_policy
-    from caril_policy.evaluation.experiment import condition_results
-    from caril_policy.evaluation.job_pool import Job, run_jobs
-    from caril_policy.evaluation.offline_metrics import offline_metrics, run_spread
-    from caril_policy.evaluation.statistics import adjust_pairs
-    from caril_policy.evaluation.uncertainty_quality import (
+    from caril_policy.evaluation.analysis.statistics import adjust_pairs
+    from caril_policy.evaluation.closed_loop.arms import ArmContext, arm_spec, load_policy
+    from caril_policy.evaluation.closed_loop.experiment import condition_results
+    from caril_policy.evaluation.closed_loop.job_pool import Job, run_jobs
+    from caril_policy.evaluation.offline.offline_metrics import offline_metrics, run_spread
+    from caril_policy.evaluation.offline.uncertainty_quality import (
         ensemble_frames,
         failure_prediction,
         offline_quality,
@@ -403,9 +403,9 @@ def run(args, plan: dict) -> dict:
     """Run the experiment and write results.json, trials.csv, figures and report.md under --output."""
     import pandas as pd
 
-    from caril_policy.evaluation.arms import arm_spec
-    from caril_policy.evaluation.figures import write_figures
-    from caril_policy.evaluation.report import write_report
+    from caril_policy.evaluation.closed_loop.arms import arm_spec
+    from caril_policy.evaluation.reporting.figures import write_figures
+    from caril_policy.evaluation.reporting.report import write_report
 
     output = args.output.with_name(args.output.name + ".partial")  # the old output stays until this one is done
     shutil.rmtree(output, ignore_errors=True)

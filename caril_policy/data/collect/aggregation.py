@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from caril_policy.data.dart import collection_world
+from caril_policy.data.collect.dart import collection_world
+from caril_policy.data.collect.shards import Staging
 from caril_policy.data.lerobot_io import dataset_problem, read_columns, remove_dataset_dir
 from caril_policy.data.metadata import (
     ACTION_KEY,
@@ -21,7 +22,6 @@ from caril_policy.data.metadata import (
     label_summary,
     write_caril_metadata,
 )
-from caril_policy.data.shards import Staging
 from caril_policy.lerobot_patches import hf_datasets_cache, lerobot_speedups
 
 

@@ -20,7 +20,7 @@ steering angles; after recording, ``--steering-scale auto`` takes ``choose_steer
 (``steering_range_rad``, ``steering_scale``), never into the data: ``action`` stays in action units.
 
 Workers write their own shards (one finalized LeRobotDataset per episode, see
-:mod:`caril_policy.data.shards`), so an interrupted run keeps every finished episode and
+:mod:`caril_policy.data.collect.shards`), so an interrupted run keeps every finished episode and
 ``--resume`` records only the missing ones; LeRobot's ``aggregate_datasets`` then merges the shards
 in plan order into ``--output``.
 """
@@ -34,13 +34,13 @@ from pathlib import Path
 from typing import Any
 
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
-from caril_policy.data.aggregation import aggregate
-from caril_policy.data.collection_plan import new_plan, plan_differences, plan_for_run
+from caril_policy.data.collect.aggregation import aggregate
+from caril_policy.data.collect.collection_plan import new_plan, plan_differences, plan_for_run
+from caril_policy.data.collect.recording import record_pending
+from caril_policy.data.collect.shards import Staging, staging_dir_for
+from caril_policy.data.collect.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
 from caril_policy.data.metadata import DEFAULT_NUM_BINS, STORAGES, read_caril_metadata
-from caril_policy.data.recording import record_pending
-from caril_policy.data.shards import Staging, staging_dir_for
-from caril_policy.data.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
 from caril_policy.sim.world import IMAGE_SIDES, World
 
 DEFAULT_TOWNS = ("town_a", "town_b")

@@ -6,10 +6,10 @@ from __future__ import annotations
 import shlex
 from typing import Any
 
-from caril_policy.data.dart import episode_seed
+from caril_policy.data.collect.dart import episode_seed
+from caril_policy.data.collect.shards import Staging
+from caril_policy.data.collect.steering_range import choose_steering_range
 from caril_policy.data.metadata import raw_features
-from caril_policy.data.shards import Staging
-from caril_policy.data.steering_range import choose_steering_range
 
 # Settings that do not change the data, so a resumed run may change them.
 NON_PLAN_KEYS = ("workers", "image_writer_threads")

@@ -10,9 +10,9 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from caril_policy.data.dart import drive, episode_route, make_env
+from caril_policy.data.collect.dart import drive, episode_route, make_env
+from caril_policy.data.collect.shards import Staging
 from caril_policy.data.metadata import build_task, raw_frame, uses_video
-from caril_policy.data.shards import Staging
 from caril_policy.lerobot_patches import cache_task_index, lerobot_speedups, quiet_datasets
 
 TEST_INTERRUPT_ENV = "CARIL_COLLECT_TEST_INTERRUPT"

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from caril_policy.data.dart import drive, episode_route, episode_seed, make_env
+from caril_policy.data.collect.dart import drive, episode_route, episode_seed, make_env
 
 RANGE_STEP_DEG = 5.0
 PILOT_IMAGE_SIZE = (16, 16)

@@ -1,7 +1,7 @@
 """``caril-hub``: push a CARIL dataset to the Hugging Face Hub, pull one, or render its card offline.
 
 Thin wrappers over LeRobot: ``push`` is ``LeRobotDataset(repo_id, root).push_to_hub(**card_kwargs)``
-with the card body from :mod:`caril_policy.data.cards` (LeRobot renders its own card template around
+with the card body from :mod:`caril_policy.data.hub.cards` (LeRobot renders its own card template around
 it, uploads everything under the root except ``images/``, ``meta/caril.json`` included, and tags the
 codebase version); ``pull`` is ``LeRobotDataset(repo_id, root=...)``, which downloads the snapshot
 into the root (and ``pull`` records the repo id and revision there), or loads it without any network
@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
-from caril_policy.data.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_dataset_card
+from caril_policy.data.hub.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_dataset_card
 from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
 from caril_policy.data.metadata import read_caril_metadata, write_text_atomic
 
@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
         "push",
         help="upload a local dataset with a card filled with its numbers",
         description="Upload the dataset at --root to the Hub repo --repo-id (dataset repo), with a card "
-        "rendered from caril_policy/data/caril_dataset_card.md and LeRobot's card template.",
+        "rendered from caril_policy/data/hub/caril_dataset_card.md and LeRobot's card template.",
         formatter_class=HelpFormatter,
     )
     push.add_argument("--root", required=True, type=Path, help="local dataset root")

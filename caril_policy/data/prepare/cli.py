@@ -46,7 +46,6 @@ from typing import Any
 import numpy as np
 
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
-from caril_policy.data.frame_selection import balance, split_episodes
 from caril_policy.data.lerobot_io import dataset_problem, read_columns, remove_dataset_dir
 from caril_policy.data.metadata import (
     ACTION_KEY,
@@ -57,8 +56,9 @@ from caril_policy.data.metadata import (
     read_caril_metadata,
     write_caril_metadata,
 )
-from caril_policy.data.prepare_summary import build_summary, print_summary, split_caril
-from caril_policy.data.split_writer import SPLITS, flips, write_split
+from caril_policy.data.prepare.frame_selection import balance, split_episodes
+from caril_policy.data.prepare.prepare_summary import build_summary, print_summary, split_caril
+from caril_policy.data.prepare.split_writer import SPLITS, flips, write_split
 from caril_policy.json_values import to_jsonable
 from caril_policy.lerobot_patches import hf_datasets_cache, lerobot_speedups
 

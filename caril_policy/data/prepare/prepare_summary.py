@@ -13,7 +13,7 @@ from caril_policy.data.metadata import (
     class_histogram,
     label_summary,
 )
-from caril_policy.data.split_writer import SPLITS, flips
+from caril_policy.data.prepare.split_writer import SPLITS, flips
 
 
 def build_summary(plan, columns, labels, in_used_towns, keep, splits, results, caps, dropped_saturated) -> dict:

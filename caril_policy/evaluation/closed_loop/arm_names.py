@@ -1,10 +1,10 @@
 """The names around the arm table that the ``caril-eval`` parser needs, light to import (no torch).
 
-The table itself, with what each arm does, is :data:`caril_policy.evaluation.arms.ARMS`; its names are
+The table itself, with what each arm does, is :data:`caril_policy.evaluation.closed_loop.arms.ARMS`; its names are
 listed here for the command line's help only (a test keeps the two lists equal).
 """
 
-from caril_policy.evaluation.handover import RANDOM_SCORE
+from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE
 
 ARM_NAMES = (
     "caril",

@@ -24,7 +24,7 @@ import torch
 from lerobot.policies.factory import make_pre_post_processors
 
 from caril_policy.correction import correct_steering
-from caril_policy.evaluation.arm_names import (  # noqa: F401  (re-exported)
+from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-exported)
     ALIASES,
     DEFAULT_ARMS,
     HANDOVER,
@@ -33,7 +33,7 @@ from caril_policy.evaluation.arm_names import (  # noqa: F401  (re-exported)
     SHARED_RUN,
     handover_name,
 )
-from caril_policy.evaluation.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
+from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
 from caril_policy.modeling_caril import CarilPolicy
 from caril_policy.steering import bin_centers, to_action_units
 from caril_policy.uncertainty import ensemble_spread, mc_dropout, single_pass_scores

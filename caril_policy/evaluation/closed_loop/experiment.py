@@ -2,7 +2,7 @@
 
 For each training run and checkpoint, every arm drives every condition's scenarios (the same
 scenarios, spawns and disturbances for every arm and run); each trial gives a row of metrics. The
-summaries are keyed by arm name and come with intervals (see :mod:`caril_policy.evaluation.statistics`).
+summaries are keyed by arm name and come with intervals (see :mod:`caril_policy.evaluation.analysis.statistics`).
 """
 
 import zlib
@@ -12,16 +12,21 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from caril_policy.evaluation.arms import HANDOVER, SHARED_RUN, ArmContext, aliased, arm_spec
-from caril_policy.evaluation.conditions import Condition
-from caril_policy.evaluation.handover import RANDOM_SCORE, handover_metrics, logged_score
-from caril_policy.evaluation.rollout import Trial, run_trials
-from caril_policy.evaluation.route_metrics import SHAPE_METRICS, driving_metrics, route_similarity, trim_at_goal
-from caril_policy.evaluation.statistics import (
+from caril_policy.evaluation.analysis.statistics import (
     exact_mcnemar,
     hierarchical_bootstrap,
     paired_departures,
     wilson_interval,
+)
+from caril_policy.evaluation.closed_loop.arms import HANDOVER, SHARED_RUN, ArmContext, aliased, arm_spec
+from caril_policy.evaluation.closed_loop.conditions import Condition
+from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE, handover_metrics, logged_score
+from caril_policy.evaluation.closed_loop.rollout import Trial, run_trials
+from caril_policy.evaluation.closed_loop.route_metrics import (
+    SHAPE_METRICS,
+    driving_metrics,
+    route_similarity,
+    trim_at_goal,
 )
 from caril_policy.sim import Scenario, World, route_from_spec
 from caril_policy.uncertainty import SCORES

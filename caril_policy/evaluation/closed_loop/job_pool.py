@@ -13,8 +13,8 @@ import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
-from caril_policy.evaluation.arms import ArmContext
-from caril_policy.evaluation.experiment import Protocol, run_arm
+from caril_policy.evaluation.closed_loop.arms import ArmContext
+from caril_policy.evaluation.closed_loop.experiment import Protocol, run_arm
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 from lerobot.envs.utils import preprocess_observation
 
-from caril_policy.evaluation.arms import DIAGNOSTICS, Arm
+from caril_policy.evaluation.closed_loop.arms import DIAGNOSTICS, Arm
 from caril_policy.sim import CarilDrivingEnv, Scenario, World
 
 # Per-step columns of a trial log; the state columns describe the car when the action was chosen (the

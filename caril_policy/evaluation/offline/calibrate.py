@@ -53,8 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     args, _ = parse_and_validate(build_parser(), argv, validate)
     from lerobot.datasets import LeRobotDataset
 
-    from caril_policy.evaluation.arms import load_policy
-    from caril_policy.evaluation.uncertainty_quality import calibration, predict_frames
+    from caril_policy.evaluation.closed_loop.arms import load_policy
+    from caril_policy.evaluation.offline.uncertainty_quality import calibration, predict_frames
     from caril_policy.uncertainty import fit_temperature
 
     loaded = load_policy(args.checkpoint, args.device)

@@ -4,7 +4,7 @@ support, accuracy, macro and weighted averages), the confusion matrix and the re
 import numpy as np
 from sklearn.metrics import classification_report, confusion_matrix
 
-from caril_policy.evaluation.statistics import t_interval
+from caril_policy.evaluation.analysis.statistics import t_interval
 
 
 def offline_metrics(predictions: dict, num_bins: int, steering_scale: float) -> dict:

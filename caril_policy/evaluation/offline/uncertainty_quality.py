@@ -20,8 +20,8 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 from torchmetrics.functional.classification import multiclass_calibration_error
 from tqdm import tqdm
 
-from caril_policy.evaluation.arms import LoadedPolicy
-from caril_policy.evaluation.statistics import t_interval
+from caril_policy.evaluation.analysis.statistics import t_interval
+from caril_policy.evaluation.closed_loop.arms import LoadedPolicy
 from caril_policy.steering import steering_labels, to_model_units
 from caril_policy.uncertainty import SCORES, ensemble_spread, fit_temperature, mc_dropout, single_pass_scores
 

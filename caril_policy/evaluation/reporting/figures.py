@@ -2,9 +2,10 @@
 
 from pathlib import Path
 
-from caril_policy.evaluation.arm_names import driving_arms
-from caril_policy.evaluation.experiment import Protocol
-from caril_policy.evaluation.plots import (
+from caril_policy.evaluation.closed_loop.arm_names import driving_arms
+from caril_policy.evaluation.closed_loop.experiment import Protocol
+from caril_policy.evaluation.closed_loop.rollout import Trial
+from caril_policy.evaluation.reporting.plots import (
     plot_auroc,
     plot_confidence,
     plot_confusion_matrix,
@@ -16,7 +17,6 @@ from caril_policy.evaluation.plots import (
     plot_trajectories,
     write_camera_gif,
 )
-from caril_policy.evaluation.rollout import Trial
 
 TRAJECTORY_PANELS = 3  # roads per condition in the trajectory figure
 

@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 from PIL import Image
 from sklearn.metrics import ConfusionMatrixDisplay
 
-from caril_policy.evaluation.rollout import Trial
+from caril_policy.evaluation.closed_loop.rollout import Trial
 from caril_policy.sim import Scenario, route_from_spec
 
 CASE_COLORS = {1: "tab:green", 2: "tab:orange", 3: "tab:gray", 4: "tab:purple"}

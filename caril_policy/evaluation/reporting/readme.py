@@ -1,7 +1,7 @@
 """Generate the README's headline results and the results pages under docs/results/, never typing a number.
 
-    python -m caril_policy.evaluation.readme --run demo=outputs/demo [--run experiment=outputs/experiment]
-    python -m caril_policy.evaluation.readme            # again from the committed records only
+    python -m caril_policy.evaluation.reporting.readme --run demo=outputs/demo [--run experiment=outputs/experiment]
+    python -m caril_policy.evaluation.reporting.readme            # again from the committed records only
 
 ``--run NAME=DIR`` (a ``make demo`` / ``make experiment`` directory) first copies what the run wrote into
 the committed record ``docs/results/NAME/`` (``eval/results.json``, ``timing.json``, the figures) and,
@@ -22,8 +22,9 @@ from pathlib import Path
 from caril_policy.dagger.comparison import FIGURE as DAGGER_FIGURE
 from caril_policy.dagger.comparison import findings as dagger_findings
 from caril_policy.dagger.comparison import table as dagger_table
-from caril_policy.evaluation.arm_names import driving_arms
-from caril_policy.evaluation.report import (
+from caril_policy.evaluation.analysis.statistics import PRIMARY_PAIRS
+from caril_policy.evaluation.closed_loop.arm_names import driving_arms
+from caril_policy.evaluation.reporting.report import (
     calibration_table,
     departures_table,
     handover_findings,
@@ -35,7 +36,6 @@ from caril_policy.evaluation.report import (
     summary,
     uncertainty_findings,
 )
-from caril_policy.evaluation.statistics import PRIMARY_PAIRS
 
 RESULTS = Path("docs") / "results"
 HEADLINE = "headline"  # the README block
@@ -242,7 +242,7 @@ def generated(readme: Path) -> dict[Path, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m caril_policy.evaluation.readme", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m caril_policy.evaluation.reporting.readme", description=__doc__)
     parser.add_argument("--readme", type=Path, default=Path("README.md"))
     parser.add_argument("--run", action="append", default=[], help="NAME=DIR of a make demo / experiment run")
     args = parser.parse_args(argv)

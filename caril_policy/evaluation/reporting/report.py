@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caril_policy.evaluation.arm_names import driving_arms, is_handover
-from caril_policy.evaluation.statistics import FAMILIES, PRIMARY_PAIRS
+from caril_policy.evaluation.analysis.statistics import FAMILIES, PRIMARY_PAIRS
+from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover
 
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
 ALPHA = 0.05
