@@ -1,5 +1,7 @@
 """Closed-loop trials, route metrics and their summaries, on the real env with a small real policy."""
 
+from dataclasses import fields
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -23,6 +25,8 @@ from caril_policy.evaluation.closed_loop.route_metrics import (
     route_similarity,
     trim_at_goal,
 )
+from caril_policy.evaluation.pipeline import STAGES, run_pipeline
+from caril_policy.evaluation.plan import EvalPlan
 from caril_policy.sim import World, draw_scenarios, paper_scenarios
 from tests.synthetic import pilotnet_policy
 
@@ -167,3 +171,33 @@ def test_the_parsers_arm_names_are_the_arm_table():
     from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES
 
     assert tuple(ARMS) == ARM_NAMES
+
+
+def test_the_pipeline_enters_each_stage_once_in_order_and_replaces_the_output_only_at_the_end(tmp_path):
+    assert [(stage.__module__.removeprefix("caril_policy.evaluation."), stage.__name__) for stage in STAGES] == [
+        ("loading", "load_runs"),
+        ("offline.predictions", "predict_offline"),
+        ("closed_loop.contexts", "build_contexts"),
+        ("closed_loop.jobs", "drive"),
+        ("analysis.checkpoint_results", "analyse"),
+        ("reporting.results_file", "write_results"),
+        ("reporting.report_and_figures", "write_report_and_figures"),
+    ]
+    output = tmp_path / "eval"
+    output.mkdir()
+    (output / "results.json").write_text("{}")  # a previous run's, kept until every stage is done
+    entered = []
+
+    def entering(name):
+        def stage(evaluation):
+            assert (output / "results.json").is_file() and evaluation.output == tmp_path / "eval.partial"
+            entered.append(name)
+            (evaluation.output / f"{len(entered)}_{name}").touch()
+
+        return stage
+
+    plan = EvalPlan(**{f.name: None for f in fields(EvalPlan)} | {"output": output})
+    run_pipeline(plan, [entering(stage.__name__) for stage in STAGES])
+    assert entered == [stage.__name__ for stage in STAGES]
+    assert sorted(p.name for p in output.iterdir()) == [f"{i}_{s.__name__}" for i, s in enumerate(STAGES, 1)]
+    assert not (tmp_path / "eval.partial").exists()

@@ -13,7 +13,7 @@ from lerobot.utils.import_utils import register_third_party_plugins
 
 from caril_policy.cli_support import ConfigError
 from caril_policy.configuration_caril import CarilConfig
-from caril_policy.evaluation.cli import trained_world
+from caril_policy.evaluation.checkpoints import trained_world
 from caril_policy.sim import World
 from tests.synthetic import pilotnet_policy
 

@@ -107,7 +107,7 @@ def collection_noise(meta: dict, dataset: Path) -> dict:
 def _settings(args) -> tuple[Settings, dict]:
     from caril_policy.configuration_caril import CarilConfig
     from caril_policy.dagger.strategies import parse_strategy
-    from caril_policy.evaluation.cli import training_dataset_root
+    from caril_policy.evaluation.checkpoints import training_dataset_root
     from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
     from caril_policy.sim import DISTRIBUTIONS
 

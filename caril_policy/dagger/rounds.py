@@ -94,7 +94,7 @@ def round_scenarios(settings: Settings, round_index: int):
 
 
 def _world(loaded, settings: Settings):
-    from caril_policy.evaluation.cli import trained_world
+    from caril_policy.evaluation.checkpoints import trained_world
 
     return trained_world(loaded.policy.config).replace(max_steps=settings.max_steps)
 

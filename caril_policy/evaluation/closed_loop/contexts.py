@@ -1,0 +1,31 @@
+"""Stage 3 of caril-eval, arm contexts: what each run's arms are built from (its checkpoint, every run's,
+the fitted temperature, the regression-only baseline, the validation scores for hand-over thresholds)."""
+
+from caril_policy.evaluation.closed_loop.arms import ArmContext
+from caril_policy.evaluation.offline.uncertainty_quality import ensemble_frames
+from caril_policy.evaluation.state import Evaluation
+
+
+def build_contexts(evaluation: Evaluation) -> None:
+    plan = evaluation.plan
+    for checkpoint in evaluation.checkpoints.values():
+        loaded, baselines, validation = checkpoint.loaded, checkpoint.baselines, checkpoint.validation
+        members = tuple(loaded.values())
+        validation_scores = None
+        if validation:
+            ensemble = (
+                {"ensemble_std": ensemble_frames(list(validation.values()))["ensemble_std"]} if len(loaded) > 1 else {}
+            )
+            validation_scores = {run: frames | ensemble for run, frames in validation.items()}
+        checkpoint.contexts = {
+            run: ArmContext(
+                policy,
+                runs=members,
+                temperature=checkpoint.quality["temperature"][run] if validation else None,
+                baselines={"regression_only": baselines[run]} if baselines else {},
+                mc_passes=plan.mc_passes,
+                validation=validation_scores[run] if validation_scores else None,
+                hold=plan.handover_hold,
+            )
+            for run, policy in loaded.items()
+        }

@@ -1,0 +1,218 @@
+"""caril-eval's plan: what to evaluate and how, checked once, before any work starts, into a typed
+:class:`EvalPlan` that every stage of :mod:`caril_policy.evaluation.pipeline` reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from caril_policy.cli_support import UsageError
+from caril_policy.configuration_caril import CarilConfig
+from caril_policy.evaluation.checkpoints import train_dir_checkpoints, trained_world, training_dataset_root
+from caril_policy.evaluation.closed_loop.arm_names import HANDOVER, handover_name
+from caril_policy.evaluation.closed_loop.arms import check_arms
+from caril_policy.evaluation.closed_loop.conditions import check_conditions
+from caril_policy.evaluation.closed_loop.experiment import Protocol
+from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE
+from caril_policy.sim.roads import TOWNS
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """Everything a caril-eval run needs, checked."""
+
+    runs: dict[str, dict[str, str]]  # run name -> checkpoint label -> pretrained_model path
+    baselines: dict[str, dict[str, str]]  # the regression-only runs, aligned with ``runs`` (or empty)
+    protocol: Protocol  # the world, arms, conditions and their scenarios
+    test_root: Path  # the prepared test split
+    val_root: Path | None  # labelled in-distribution frames: temperatures and score thresholds
+    offline_sets: dict[str, Path]  # name -> labelled shifted test set
+    mc_passes: int
+    handover_hold: int  # steps the expert drives at least
+    device: str
+    workers: int  # closed-loop processes
+    output: Path
+
+    @property
+    def labels(self) -> list[str]:
+        """The checkpoint labels every run has, in order; the last is the final checkpoint."""
+        return list(next(iter(self.runs.values())))
+
+
+def split(text: str) -> list[str]:
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
+def resolve_runs(train_dirs: list[Path], checkpoint_paths: list[str], which: str) -> dict[str, dict[str, str]]:
+    """Run name -> checkpoint label -> path, for every ``--train-dir`` and ``--checkpoint``; every run
+    must have the same checkpoint labels (so checkpoints pool across runs)."""
+    runs: dict[str, dict[str, str]] = {}
+
+    def add(name: str, checkpoints: dict[str, str]) -> None:
+        unique = name
+        while unique in runs:
+            unique += "_"
+        runs[unique] = checkpoints
+
+    for train_dir in train_dirs:
+        add(train_dir.resolve().name, train_dir_checkpoints(train_dir, which))
+    for path in checkpoint_paths:  # a missing one is named by CarilConfig.from_pretrained in build_plan()
+        add(Path(path).parent.name if Path(path).name == "pretrained_model" else Path(path).name, {"final": path})
+    if not runs:
+        raise UsageError("give at least one --train-dir or --checkpoint")
+    labels = {tuple(checkpoints) for checkpoints in runs.values()}
+    if len(labels) > 1:
+        raise UsageError(f"the runs have different checkpoints {sorted(labels)}; evaluate runs of the same length")
+    return runs
+
+
+def build_plan(
+    *,
+    train_dir: list[Path],
+    checkpoint: list[str],
+    checkpoints: str,
+    test_dataset: Path | None,
+    val_dataset: Path | None,
+    offline_set: list[str],
+    regression_only_dir: list[Path],
+    mc_passes: int,
+    handover_scores: str,
+    handover_rates: str,
+    handover_hold: int,
+    handover_conditions: str,
+    arms: str,
+    conditions: str,
+    scenarios: int,
+    town: str,
+    trials: int,
+    seed: int,
+    n_points: int,
+    device: str,
+    workers: int,
+    output: Path,
+    overwrite: bool,
+) -> EvalPlan:
+    """The plan of caril-eval's arguments (keywords named as its flags), checked before any work starts;
+    bad input raises a :class:`UsageError` naming the flag."""
+    for name, value, low in (
+        ("--trials", trials, 1),
+        ("--scenarios", scenarios, 1),
+        ("--n-points", n_points, 10),
+        ("--workers", workers, 1),
+    ):
+        if value < low:
+            raise UsageError(f"{name} must be at least {low}, got {value}")
+    if town not in TOWNS:
+        raise UsageError(f"unknown town {town!r}; valid choices: {', '.join(TOWNS)}")
+    try:
+        checked_conditions = check_conditions(split(conditions))
+        extra_arms = handover_arms(handover_scores, handover_rates)
+        checked_arms = check_arms(split(arms) + extra_arms)
+        checked_handover_conditions = tuple(c.name for c in check_conditions(split(handover_conditions)))
+    except ValueError as error:
+        raise UsageError(str(error)) from error
+    if handover_hold < 1:
+        raise UsageError(f"--handover-hold must be at least 1, got {handover_hold}")
+    if extra_arms and set(checked_handover_conditions) - {c.name for c in checked_conditions}:
+        raise UsageError(f"--handover-conditions {list(checked_handover_conditions)} must be among --conditions")
+    if not checked_conditions or not checked_arms:
+        raise UsageError("--conditions and --arms must name at least one each")
+    if output.exists() and not overwrite:
+        raise UsageError(f"{output} exists; pass --overwrite to replace it")
+    if output.exists() and not (output / "results.json").is_file():
+        raise UsageError(f"{output} is not a caril-eval output (no results.json); --overwrite only replaces those")
+    runs = resolve_runs(train_dir, checkpoint, checkpoints)
+    if mc_passes < 2:
+        raise UsageError(f"--mc-passes must be at least 2, got {mc_passes}")
+    baselines = _baseline_runs(regression_only_dir, checkpoints, runs)
+    sets = _offline_sets(offline_set)
+    for arm in checked_arms:
+        missing = {
+            "validation": val_dataset is None,
+            "ensemble": len(runs) < 2,
+            "regression_only": not baselines,
+        }.get(arm.needs, False)
+        if missing:
+            raise UsageError(
+                f"the {arm.name} arm needs "
+                + {
+                    "validation": "--val-dataset",
+                    "ensemble": "at least two training runs",
+                    "regression_only": "--regression-only-dir",
+                }[arm.needs]
+            )
+    paths = [path for run_checkpoints in runs.values() for path in run_checkpoints.values()]
+    worlds = {trained_world(CarilConfig.from_pretrained(p)) for p in paths}
+    if len(worlds) > 1:
+        raise UsageError(f"the checkpoints were trained for different worlds: {sorted(map(str, worlds))}")
+    data_root = training_dataset_root(paths[-1])
+    test_root = test_dataset or (data_root.parent / "test" if data_root is not None else None)
+    if test_root is None or not (test_root / "meta" / "info.json").is_file():
+        raise UsageError(f"no test split at {test_root}; pass --test-dataset <prepared>/test")
+    protocol = Protocol(
+        world=worlds.pop(),
+        arms=tuple(arm.name for arm in checked_arms),
+        conditions=tuple(checked_conditions),
+        scenarios=scenarios,
+        seed=seed,
+        paper_town=town,
+        paper_trials=trials,
+        n_points=n_points,
+        arm_conditions={
+            arm.name: checked_handover_conditions for arm in checked_arms if arm.name.startswith(HANDOVER + ":")
+        },
+    )
+    for name, root in {"--val-dataset": val_dataset, **sets}.items():
+        if root is not None and not (root / "meta" / "info.json").is_file():
+            raise UsageError(f"{name}: no LeRobot dataset at {root}")
+    return EvalPlan(
+        runs=runs,
+        baselines=baselines,
+        protocol=protocol,
+        test_root=test_root,
+        val_root=val_dataset,
+        offline_sets=sets,
+        mc_passes=mc_passes,
+        handover_hold=handover_hold,
+        device=device,
+        workers=workers,
+        output=output,
+    )
+
+
+def handover_arms(scores_text: str, rates_text: str) -> list[str]:
+    """The hand-over arms of ``--handover-scores`` x ``--handover-rates``, plus the random baseline."""
+    scores = split(scores_text)
+    if not scores:
+        return []
+    try:
+        rates = [float(rate) for rate in split(rates_text)]
+    except ValueError:
+        raise UsageError(f"--handover-rates must be numbers, got {rates_text!r}") from None
+    return [handover_name(score, rate) for score in [*scores, RANDOM_SCORE] for rate in rates]
+
+
+def _offline_sets(items: list[str]) -> dict[str, Path]:
+    sets = {}
+    for item in items:
+        name, _, directory = item.partition("=")
+        if not name or not directory or name in ("test", *sets):
+            raise UsageError(f"--offline-set wants NAME=DIR with a new name other than 'test', got {item!r}")
+        sets[name] = Path(directory)
+    return sets
+
+
+def _baseline_runs(directories: list[Path], which: str, runs: dict) -> dict[str, dict[str, str]]:
+    """Run name -> checkpoint label -> path of the regression-only runs, aligned with ``runs``."""
+    if not directories:
+        return {}
+    if len(directories) != len(runs):
+        raise UsageError(f"give one --regression-only-dir per training run ({len(runs)}), got {len(directories)}")
+    labels = list(next(iter(runs.values())))
+    baselines = {}
+    for run, directory in zip(runs, directories, strict=True):
+        run_checkpoints = train_dir_checkpoints(directory, which)
+        if list(run_checkpoints) != labels:
+            raise UsageError(f"{directory} has checkpoints {list(run_checkpoints)}, the CARIL runs {labels}")
+        baselines[run] = run_checkpoints
+    return baselines
