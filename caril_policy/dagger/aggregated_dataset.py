@@ -17,6 +17,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+from lerobot.datasets import LeRobotDataset
+from lerobot.datasets.aggregate import aggregate_datasets
+from lerobot.datasets.compute_stats import get_feature_stats
+from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+from lerobot.datasets.dataset_tools import add_features
+from lerobot.datasets.io_utils import load_stats, write_stats
 
 from caril_policy.caril_metadata import read_caril_metadata, write_caril_metadata, write_text_atomic
 from caril_policy.data.lerobot_io import remove_dataset_dir
@@ -54,10 +60,6 @@ def _publish(staging: Path, path: Path) -> None:
 
 def write_base(source: Path, output: Path, repo_id: str) -> None:
     """Round 0: the dataset at ``source`` with the provenance columns added (LeRobot's ``add_features``)."""
-    from lerobot.datasets import LeRobotDataset
-    from lerobot.datasets.compute_stats import get_feature_stats
-    from lerobot.datasets.dataset_tools import add_features
-    from lerobot.datasets.io_utils import load_stats, write_stats
 
     staging = _staging(output)
     with lerobot_speedups(), quiet_datasets():
@@ -89,8 +91,6 @@ def write_labels(
     (the round's summary) goes to its ``meta/dagger_round.json``."""
     if not chosen:
         raise ValueError("a round must label at least one frame")
-    from lerobot.datasets import LeRobotDataset
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata(repo_id=f"local/{base.name}", root=base)
     features = {key: value for key, value in meta.features.items() if key not in LEROBOT_COLUMNS}
@@ -141,8 +141,6 @@ def read_round_record(labels: Path) -> dict:
 def append(previous: Path, labels: Path, output: Path, repo_id: str, record: dict) -> None:
     """``previous`` + the episodes of ``labels`` at ``output`` (LeRobot's ``aggregate_datasets``), with
     ``record`` (this round's settings and counts) added to the ``dagger`` record of ``meta/caril.json``."""
-    from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     staging = _staging(output)
     meta = read_caril_metadata(previous)

@@ -14,6 +14,7 @@ from scipy import stats
 from caril_policy.dagger.aggregated_dataset import read_round_record
 from caril_policy.dagger.rounds import Settings, round_dir
 from caril_policy.evaluation.analysis.statistics import paired_departures, t_interval, wilson_interval
+from caril_policy.evaluation.reporting.plots import plot_departure_curves
 from caril_policy.evaluation.reporting.report import ALPHA
 
 FIGURE = "dagger.png"
@@ -96,7 +97,6 @@ def _pairs(strategies: tuple[str, ...]) -> list[tuple[str, str]]:
 
 def plot_curves(results: dict, path: Path) -> Path:
     """Departure rate (95% Wilson interval) against the expert labels used, one line per strategy."""
-    from caril_policy.evaluation.reporting.plots import plot_departure_curves
 
     lines = {name: ([r["labels"] for r in e["rounds"]], e["rounds"]) for name, e in results["strategies"].items()}
     title = f"data aggregation at equal expert labels, {results['settings']['eval_condition']}"

@@ -30,11 +30,21 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from lerobot.datasets import LeRobotDataset
 
 from caril_policy.caril_metadata import write_text_atomic
 from caril_policy.dagger.aggregated_dataset import append, read_round_record, write_base, write_labels
 from caril_policy.dagger.strategies import Strategy, expert_visits, parse_strategy, policy_visits
+from caril_policy.evaluation.analysis.statistics import wilson_interval
+from caril_policy.evaluation.checkpoints import trained_world
+from caril_policy.evaluation.closed_loop.arms import CarilArm, load_policy
+from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
+from caril_policy.evaluation.closed_loop.experiment import stream_seed
+from caril_policy.evaluation.closed_loop.handover import HandoverArm, threshold_for_rate
+from caril_policy.evaluation.closed_loop.rollout import run_trials
+from caril_policy.evaluation.offline.uncertainty_quality import predict_frames
 from caril_policy.json_values import to_jsonable
+from caril_policy.sim import draw_scenario, draw_scenarios
 
 STREAM = "dagger"  # the scenario stream of the rounds' roads (recording and evaluation have their own)
 EVAL_ARM = "caril"
@@ -84,7 +94,6 @@ def dataset_of(output: Path, run: str, strategy: str, round_index: int) -> Path:
 
 def round_scenarios(settings: Settings, round_index: int):
     """Round ``round_index``'s roads: the next ``scenarios_per_round`` of the dagger stream."""
-    from caril_policy.sim import draw_scenario
 
     first = (round_index - 1) * settings.scenarios_per_round
     return [
@@ -94,7 +103,6 @@ def round_scenarios(settings: Settings, round_index: int):
 
 
 def _world(loaded, settings: Settings):
-    from caril_policy.evaluation.checkpoints import trained_world
 
     return trained_world(loaded.policy.config).replace(max_steps=settings.max_steps)
 
@@ -107,7 +115,6 @@ def _interrupt(strategy: str, round_index: int, stage: str) -> None:
 
 def _stream_seeds(scenarios, run_index: int) -> list[int]:
     """The CARIL arm's trial streams, as caril-eval draws them for training run ``run_index``."""
-    from caril_policy.evaluation.closed_loop.experiment import stream_seed
 
     return [stream_seed(s, EVAL_ARM, run_index) for s in scenarios]
 
@@ -116,8 +123,6 @@ def visit_and_choose(
     settings: Settings, strategy: Strategy, loaded, scenarios, noise: dict, round_index: int, run_index: int
 ):
     """Drive the round's roads as ``strategy`` says; the visited frames, the chosen ones and a summary."""
-    from caril_policy.evaluation.closed_loop.arms import CarilArm
-    from caril_policy.evaluation.closed_loop.handover import HandoverArm, threshold_for_rate
 
     world = _world(loaded, settings)
     threshold = None
@@ -146,9 +151,6 @@ def visit_and_choose(
 
 
 def _validation_scores(settings: Settings, loaded) -> dict:
-    from lerobot.datasets import LeRobotDataset
-
-    from caril_policy.evaluation.offline.uncertainty_quality import predict_frames
 
     root = Path(settings.val_dataset)
     return predict_frames(loaded, LeRobotDataset(repo_id=f"local/{root.name}", root=root), settings.mc_passes)
@@ -185,11 +187,6 @@ def train_round(settings: Settings, previous: str, dataset: Path, output: Path, 
 
 def evaluate(settings: Settings, checkpoint: str, run_index: int) -> dict:
     """Departures of the CARIL arm on the evaluation condition's scenarios (the same for every checkpoint)."""
-    from caril_policy.evaluation.analysis.statistics import wilson_interval
-    from caril_policy.evaluation.closed_loop.arms import CarilArm, load_policy
-    from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
-    from caril_policy.evaluation.closed_loop.rollout import run_trials
-    from caril_policy.sim import draw_scenarios
 
     loaded = load_policy(checkpoint)
     condition = CONDITIONS[settings.eval_condition]
@@ -230,7 +227,6 @@ def run_rounds(settings: Settings, output: Path, noise: dict, log=print) -> None
 
 def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name: str, r: int, log) -> None:
     """The missing stages of round ``r`` of strategy ``name`` from a run's checkpoint."""
-    from caril_policy.evaluation.closed_loop.arms import load_policy
 
     run_index, run = indexed_run
     here = round_dir(output, run[0], name, r)

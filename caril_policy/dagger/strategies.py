@@ -16,7 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from caril_policy.data.collect.dart import drive
 from caril_policy.evaluation.closed_loop.handover import logged_score
+from caril_policy.evaluation.closed_loop.rollout import run_trials
+from caril_policy.sim import CarilDrivingEnv
 
 SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std")  # the scores one policy gives in closed loop
 CONFIDENCE = "confidence"
@@ -52,8 +55,6 @@ def parse_strategy(name: str) -> Strategy:
 
 def expert_visits(scenarios, world, noise: dict) -> list[dict]:
     """Every frame of the expert driving ``scenarios`` with caril-collect's DART noise."""
-    from caril_policy.data.collect.dart import drive
-    from caril_policy.sim import CarilDrivingEnv
 
     visits = []
     for index, scenario in enumerate(scenarios):
@@ -69,7 +70,6 @@ def expert_visits(scenarios, world, noise: dict) -> list[dict]:
 
 def policy_visits(arm, scenarios, world, stream_seeds: list[int], score: str | None) -> list[dict]:
     """Every frame of ``arm`` driving ``scenarios`` (one batch), in scenario then step order."""
-    from caril_policy.evaluation.closed_loop.rollout import run_trials
 
     per_trial: list[list[dict]] = [[] for _ in scenarios]
 

@@ -8,10 +8,7 @@ stores T as ``correction_temperature`` in the checkpoint's ``config.json``, whic
 """
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 from caril_policy.cli_support import UsageError, parse_and_validate
@@ -37,40 +34,21 @@ def validate(args) -> None:
         raise UsageError(f"--dataset {args.dataset}: no LeRobot dataset there")
 
 
-def write_temperature(checkpoint: Path, temperature: float) -> Path:
-    """Set ``correction_temperature`` in ``checkpoint/config.json`` atomically."""
-    path = checkpoint / "config.json"
-    config = json.loads(path.read_text())
-    config["correction_temperature"] = temperature
-    fd, tmp = tempfile.mkstemp(dir=checkpoint, prefix=".config.", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(config, f, indent=4)
-    os.replace(tmp, path)
-    return path
-
-
 def main(argv: list[str] | None = None) -> int:
     args, _ = parse_and_validate(build_parser(), argv, validate)
-    from lerobot.datasets import LeRobotDataset
+    # The command's one deferred import: torch and LeRobot load after parsing (--help answers at once).
+    from caril_policy.evaluation.offline import temperature as fitting
 
-    from caril_policy.evaluation.closed_loop.arms import load_policy
-    from caril_policy.evaluation.offline.uncertainty_quality import calibration, predict_frames
-    from caril_policy.uncertainty import fit_temperature
-
-    loaded = load_policy(args.checkpoint, args.device)
-    frames = predict_frames(loaded, LeRobotDataset(f"local/{args.dataset.name}", root=args.dataset), mc_passes=2)
-    temperature = fit_temperature(frames["logits"], frames["label"])
-    before, after = (
-        calibration(frames["logits"], frames["label"]),
-        calibration(frames["logits"], frames["label"], temperature),
-    )
+    fitted = fitting.fit_checkpoint_temperature(args.checkpoint, args.dataset, args.device)
+    temperature, before, after = fitted["temperature"], fitted["before"], fitted["after"]
     print(
-        f"temperature {temperature:.4f} on {len(frames['label'])} frames of {args.dataset}: "
+        f"temperature {temperature:.4f} on {fitted['frames']} frames of {args.dataset}: "
         f"NLL {before['nll']:.4f} -> {after['nll']:.4f}, ECE {before['ece']:.4f} -> {after['ece']:.4f}, "
         f"Brier {before['brier']:.4f} -> {after['brier']:.4f}"
     )
     if args.write:
-        print(f"wrote correction_temperature={temperature:.4f} to {write_temperature(args.checkpoint, temperature)}")
+        written = fitting.write_temperature(args.checkpoint, temperature)
+        print(f"wrote correction_temperature={temperature:.4f} to {written}")
     return 0
 
 
