@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from lerobot.datasets.aggregate import aggregate_datasets
 
 from caril_policy.data.collect.dart import collection_world
 from caril_policy.data.collect.shards import Staging
@@ -23,15 +25,11 @@ from caril_policy.data.metadata import (
     write_caril_metadata,
 )
 from caril_policy.lerobot_patches import hf_datasets_cache, lerobot_speedups
+from caril_policy.steering import SCALE_CANDIDATES, choose_steering_scale
 
 
 def aggregate(plan: dict[str, Any], staging: Staging, output: Path, recording: dict[str, Any], log=print) -> dict:
     """Merge the finished shards (plan order) with LeRobot, add meta/caril.json, move it to ``output``."""
-    import torch
-    from lerobot.datasets.aggregate import aggregate_datasets
-
-    from caril_policy.steering import SCALE_CANDIDATES, choose_steering_scale
-
     done = staging.finished()
     missing = [e["plan_index"] for e in plan["episodes"] if e["plan_index"] not in done]
     if missing:

@@ -33,14 +33,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from highway_env.vehicle.kinematics import Vehicle
+
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
-from caril_policy.data.collect.aggregation import aggregate
-from caril_policy.data.collect.collection_plan import new_plan, plan_differences, plan_for_run
-from caril_policy.data.collect.recording import record_pending
-from caril_policy.data.collect.shards import Staging, staging_dir_for
+from caril_policy.data.collect.collection_plan import plan_differences
+from caril_policy.data.collect.shards import Staging, is_complete_collection, staging_dir_for
 from caril_policy.data.collect.steering_range import PILOT_IMAGE_SIZE, RANGE_STEP_DEG
-from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
-from caril_policy.data.metadata import DEFAULT_NUM_BINS, STORAGES, read_caril_metadata
+from caril_policy.data.lerobot_io import looks_like_dataset_dir
+from caril_policy.data.metadata import DEFAULT_NUM_BINS, STORAGES
+from caril_policy.sim import CAMERAS, DISTRIBUTIONS, MAX_STEERING_ANGLE, PALETTES, ROUTE_NAMES, TOWNS
 from caril_policy.sim.world import IMAGE_SIDES, World
 
 DEFAULT_TOWNS = ("town_a", "town_b")
@@ -180,9 +181,6 @@ def _parse_auto_or_float(text: str, name: str, low: float, high: float) -> str |
 
 def resolve_config(args: argparse.Namespace) -> dict[str, Any]:
     """Validate the command line; the returned config fixes the data (it is the plan's identity)."""
-    from highway_env.vehicle.kinematics import Vehicle
-
-    from caril_policy.sim import CAMERAS, DISTRIBUTIONS, MAX_STEERING_ANGLE, PALETTES, ROUTE_NAMES, TOWNS
 
     if args.scenarios is not None:
         if args.towns is not None or args.routes is not None:
@@ -284,7 +282,7 @@ def check_output(args: argparse.Namespace, config: dict[str, Any]) -> Staging:
                 + "; ".join(differences)
                 + "); repeat its settings, or pass --overwrite to start over"
             )
-        if output_used and not _is_complete_collection(output):
+        if output_used and not is_complete_collection(output):
             raise UsageError(f"--resume: {output} exists; remove it or pass --overwrite to start over")
         return staging
     if output_used:
@@ -300,11 +298,6 @@ def check_output(args: argparse.Namespace, config: dict[str, Any]) -> Staging:
     return staging
 
 
-def _is_complete_collection(output: Path) -> bool:
-    """A finished ``caril-collect`` output (its staging may survive a kill right after the rename)."""
-    return dataset_problem(output) is None and (output / "meta" / "caril.json").is_file()
-
-
 def _validate(args: argparse.Namespace) -> tuple[dict[str, Any], Staging]:
     config = resolve_config(args)
     return config, check_output(args, config)
@@ -313,68 +306,10 @@ def _validate(args: argparse.Namespace) -> tuple[dict[str, Any], Staging]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args, (config, staging) = parse_and_validate(build_parser(), argv, _validate)
-    output: Path = args.output
+    # The command's one deferred import: LeRobot and the recording load after parsing (--help answers at once).
+    from caril_policy.data.collect.runner import collect
 
-    if args.overwrite:
-        if output.exists() and any(output.iterdir()):
-            remove_dataset_dir(output)
-        if staging.root.exists():
-            staging.remove()
-    if args.resume and _is_complete_collection(output):
-        staging.remove()
-        print(f"{output} is already complete; removed the leftover staging directory {staging.root}")
-        return 0
-    if args.resume:
-        staging.clean_for_resume()
-        plan = staging.read_plan()
-    else:
-        plan = new_plan(config, staging, argv)
-    plan = plan_for_run(plan, config)
-    what = (
-        f"{config['scenarios']} scenarios 0-{config['episodes_per_route'] - 1}"
-        if config["scenarios"]
-        else f"{', '.join(config['towns'])} x {', '.join(config['routes'])} x {config['episodes_per_route']}"
-    )
-    print(
-        f"collecting {len(plan['episodes'])} episodes ({what}) at "
-        f"{config['image_size'][0]}x{config['image_size'][1]}, steering range "
-        f"{plan['steering_range_deg']:g} deg, {config['workers']} worker(s); staging in {staging.root}"
-    )
-    try:
-        recording = record_pending(plan, staging, config["workers"])
-    except KeyboardInterrupt:
-        done = len(staging.finished())
-        print(
-            f"\ninterrupted: {done} of {len(plan['episodes'])} episodes are recorded in {staging.root}; "
-            f"rerun the same command with --resume to finish",
-            file=sys.stderr,
-        )
-        return 130
-    except Exception:
-        done = len(staging.finished())
-        print(
-            f"\nrecording failed; the {done} finished episodes stay in {staging.root} "
-            "(rerun the same command with --resume once the cause is fixed)",
-            file=sys.stderr,
-        )
-        raise
-    caril = aggregate(plan, staging, output, recording)
-    print(
-        f"wrote {caril['frames']} frames in {caril['episodes']} episodes to {output} "
-        f"(repo id {plan['repo_id']}); steering range {caril['steering_range_deg']:g} deg, "
-        f"label scale {caril['steering_scale']:g} (clips {caril['saturated_share']['chosen_scale']:.1%} of labels; "
-        f"the paper's x4 would clip {caril['saturated_share']['paper_scale_4']:.1%}); "
-        f"class histogram {caril['class_histogram']}; aggregation {caril['aggregation_seconds']:.1f} s; "
-        f"metadata in {output / 'meta' / 'caril.json'}"
-    )
-    return 0
-
-
-def load_collected(root: Path, repo_id: str | None = None):
-    """The dataset at ``root`` and its CARIL metadata (convenience for notebooks and tests)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(repo_id or f"local/{Path(root).name}", root=root), read_caril_metadata(root)
+    return collect(config, staging, args.output, args.overwrite, args.resume, argv)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from caril_policy.data.collect.dart import episode_seed
 from caril_policy.data.collect.shards import Staging
 from caril_policy.data.collect.steering_range import choose_steering_range
 from caril_policy.data.metadata import raw_features
+from caril_policy.sim import draw_scenarios
 
 # Settings that do not change the data, so a resumed run may change them.
 NON_PLAN_KEYS = ("workers", "image_writer_threads")
@@ -24,8 +25,6 @@ def plan_episodes(config: dict[str, Any]) -> list[dict[str, Any]]:
     """Every (town, route, repeat) episode in plan order, with its seed; for a scenario collection,
     one episode on each of the distribution's first ``episodes_per_route`` scenarios (record stream)."""
     if config.get("scenarios"):
-        from caril_policy.sim import draw_scenarios
-
         scenarios = draw_scenarios(config["scenarios"], config["episodes_per_route"], config["seed"], "record")
         return [
             {

@@ -8,6 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from caril_policy.sim import CarilDrivingEnv, OrnsteinUhlenbeckNoise, World, draw_scenario
+from caril_policy.sim.roads import town_route
+
 NOISE_STREAM = 0x0DA7  # extra entropy word: the noise generator of an episode
 
 
@@ -20,7 +23,6 @@ def episode_seed(base_seed: int, town: str, route: str, repeat: int, stream: str
 def collection_world(config: dict[str, Any], steering_range_rad: float, image_size=None):
     """The :class:`~caril_policy.sim.world.World` a collection records in (no disturbance: the noise is
     the expert's); ``image_size`` overrides the config's (pilot runs)."""
-    from caril_policy.sim import World
 
     return World(
         image_size=tuple(image_size or config["image_size"]),
@@ -39,8 +41,6 @@ def collection_world(config: dict[str, Any], steering_range_rad: float, image_si
 def episode_route(config: dict[str, Any], town: str, route: str, index: int | None = None, stream: str = "record"):
     """The road of an episode: route ``route`` of town ``town``, or scenario ``index`` of the
     distribution named by ``config["scenarios"]`` (then ``town`` is that name)."""
-    from caril_policy.sim import draw_scenario
-    from caril_policy.sim.roads import town_route
 
     if config.get("scenarios"):
         return draw_scenario(config["scenarios"], index, config["seed"], stream).route
@@ -49,14 +49,12 @@ def episode_route(config: dict[str, Any], town: str, route: str, index: int | No
 
 def make_env(config: dict[str, Any], route, steering_range_rad: float, image_size=None):
     """The driving env of a collection's episode on the road ``route`` (a RouteSpec)."""
-    from caril_policy.sim import CarilDrivingEnv
 
     return CarilDrivingEnv(route=route, world=collection_world(config, steering_range_rad, image_size))
 
 
 def drive(env, seed: int, config: dict[str, Any], on_frame=None) -> dict[str, Any]:
     """One DART episode: execute clip(expert + OU noise); call ``on_frame(obs, info, executed)``."""
-    from caril_policy.sim import OrnsteinUhlenbeckNoise
 
     noise_cfg = config["noise"]
     noise = OrnsteinUhlenbeckNoise(

@@ -36,6 +36,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from caril_policy.data.lerobot_io import dataset_problem
 from caril_policy.json_values import to_jsonable
 
 PLAN_FILE = "plan.json"
@@ -145,3 +146,8 @@ def write_json_atomic(path: Path, data: Any) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def is_complete_collection(output: Path) -> bool:
+    """A finished ``caril-collect`` output (its staging may survive a kill right after the rename)."""
+    return dataset_problem(output) is None and (output / "meta" / "caril.json").is_file()
