@@ -10,6 +10,7 @@ import pytest
 
 from caril_policy.data.hub import cli as hub
 from caril_policy.data.hub.cards import card_kwargs, render_dataset_card
+from caril_policy.data.hub.pulls import record_pull
 from caril_policy.data.metadata import read_caril_metadata
 from caril_policy.data.prepare import cli as prepare
 from tests.test_data_support import SCALE, write_raw_dataset
@@ -123,7 +124,7 @@ def pulled(raw, tmp_path) -> Path:
     """A copy of ``raw`` recorded as pulled from user/caril-raw at revision v3.0, as ``caril-hub pull`` leaves it."""
     root = tmp_path / "pulled"
     shutil.copytree(raw, root)
-    hub.record_pull(root, "user/caril-raw", "v3.0")
+    record_pull(root, "user/caril-raw", "v3.0")
     return root
 
 

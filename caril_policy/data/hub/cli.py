@@ -13,18 +13,14 @@ call when the root already holds the complete dataset that an earlier ``pull`` r
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import sys
 from pathlib import Path
 
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
-from caril_policy.data.hub.cards import DEFAULT_LICENSE, TAGS, card_kwargs, render_dataset_card
-from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir, remove_dataset_dir
+from caril_policy.data.hub.cards import DEFAULT_LICENSE, render_dataset_card
+from caril_policy.data.hub.pulls import check_pulled_from
+from caril_policy.data.lerobot_io import dataset_problem, looks_like_dataset_dir
 from caril_policy.data.metadata import read_caril_metadata, write_text_atomic
-
-# What ``pull`` downloaded into a root, kept beside huggingface_hub's own download records (never uploaded).
-PULL_RECORD = ".cache/huggingface/caril-hub-pull.json"
 
 # Hub license identifiers accepted by --license (https://huggingface.co/docs/hub/repositories-licenses).
 LICENSES = (
@@ -153,67 +149,6 @@ def validate_pull(args: argparse.Namespace) -> str:
     return "download"
 
 
-def pull_record_path(root: Path) -> Path:
-    return Path(root) / PULL_RECORD
-
-
-def record_pull(root: Path, repo_id: str, revision: str) -> None:
-    """Record that ``root`` holds ``repo_id`` at ``revision`` as pulled from the Hub."""
-    path = pull_record_path(root)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"repo_id": repo_id, "revision": revision}) + "\n")
-
-
-def check_pulled_from(root: Path, repo_id: str, revision: str | None) -> None:
-    """Refuse a complete ``root`` unless ``pull`` downloaded ``repo_id`` into it (at ``revision`` when given)."""
-    replace = f"pass --overwrite to replace it with {repo_id}, or choose another --root"
-    path = pull_record_path(root)
-    try:
-        record = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise UsageError(
-            f"--root {root} already holds a dataset that caril-hub did not pull (no {PULL_RECORD}), so it may not "
-            f"be {repo_id}; {replace}"
-        ) from None
-    except (OSError, json.JSONDecodeError) as error:
-        raise UsageError(f"--root {root}: {path} is unreadable ({error}); {replace}") from None
-    if record.get("repo_id") != repo_id:
-        raise UsageError(f"--root {root} holds {record.get('repo_id')}, not {repo_id}; {replace}")
-    if revision is not None and record.get("revision") != revision:
-        raise UsageError(
-            f"--root {root} holds {repo_id} at revision {record.get('revision')}, not {revision}; "
-            "pass --overwrite to download that revision, or choose another --root"
-        )
-
-
-def push(args: argparse.Namespace) -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    dataset = LeRobotDataset(args.repo_id, root=args.root)
-    tags = TAGS + [t.strip() for t in args.tags.split(",") if t.strip()]
-    kwargs = card_kwargs(args.root, args.repo_id, args.license)
-    kwargs.pop("license")
-    dataset.push_to_hub(
-        branch=args.branch, tags=tags, license=args.license, private=True if args.private else None, **kwargs
-    )
-    print(f"pushed {args.root} ({dataset.meta.total_frames} frames) to https://huggingface.co/datasets/{args.repo_id}")
-
-
-def pull(args: argparse.Namespace, state: str) -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    if state == "download" and args.overwrite and args.root.exists():
-        remove_dataset_dir(args.root)
-    dataset = LeRobotDataset(args.repo_id, root=args.root, revision=args.revision)
-    if state == "download":
-        record_pull(args.root, args.repo_id, dataset.revision)  # the revision LeRobot resolved, e.g. v3.0
-    how = "already complete, loaded without downloading" if state == "complete" else "downloaded"
-    print(
-        f"{args.repo_id}: {dataset.meta.total_frames} frames, {dataset.meta.total_episodes} episodes at "
-        f"{args.root} ({how})"
-    )
-
-
 def validate(args: argparse.Namespace) -> str | None:
     """The checks of ``args.command``; for ``pull``, the state :func:`validate_pull` found."""
     if args.command == "push":
@@ -229,41 +164,19 @@ def validate(args: argparse.Namespace) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args, state = parse_and_validate(build_parser(), argv, validate)
+    if args.command in ("push", "pull"):
+        # The command's one deferred import: LeRobot and the Hub client load after parsing (--help answers at once).
+        from caril_policy.data.hub import transfer
 
-    from huggingface_hub.errors import (
-        HfHubHTTPError,
-        LocalEntryNotFoundError,
-        OfflineModeIsEnabled,
-        RepositoryNotFoundError,
-    )
-
-    created = args.command == "pull" and not args.root.exists()
-    try:
         if args.command == "push":
-            push(args)
-        elif args.command == "pull":
-            pull(args, state)
-    except RepositoryNotFoundError:
-        print(
-            f"caril-hub: {args.repo_id} not found on the Hub (or private: log in with `hf auth login`)", file=sys.stderr
-        )
-        return 1
-    except (LocalEntryNotFoundError, OfflineModeIsEnabled, ConnectionError) as error:
-        print(f"caril-hub: cannot reach the Hub (offline?): {error}", file=sys.stderr)
-        return 1
-    except HfHubHTTPError as error:
-        print(f"caril-hub: the Hub refused the request: {error}", file=sys.stderr)
-        return 1
-    finally:
-        if created and args.root.is_dir() and not any(args.root.rglob("*.parquet")):
-            shutil.rmtree(args.root, ignore_errors=True)  # nothing usable came down: leave no half root
-    if args.command == "card":
-        card = render_dataset_card(args.root, args.repo_id, args.license)
-        if args.output:
-            write_text_atomic(args.output, str(card))
-            print(f"wrote the card of {args.root} to {args.output}")
-        else:
-            print(str(card))
+            return transfer.push(args.repo_id, args.root, args.tags, args.license, args.branch, args.private)
+        return transfer.pull(args.repo_id, args.root, args.revision, args.overwrite, state)
+    card = render_dataset_card(args.root, args.repo_id, args.license)
+    if args.output:
+        write_text_atomic(args.output, str(card))
+        print(f"wrote the card of {args.root} to {args.output}")
+    else:
+        print(str(card))
     return 0
 
 
