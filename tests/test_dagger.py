@@ -127,7 +127,9 @@ def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained
     first = json.loads((output / "results.json").read_text())["timing"]
     run("caril-dagger", *args, "--resume")  # nothing left to do: the results again, the time added
     again = json.loads((output / "results.json").read_text())["timing"]
-    assert first["invocations"] == 1 and again["invocations"] == 2 and again["seconds"] > first["seconds"]
+    # A resume with nothing left to do takes less than the 0.1 s the seconds are rounded to (its imports come
+    # before the clock starts), so the seconds may stay the same; the invocation is counted.
+    assert first["invocations"] == 1 and again["invocations"] == 2 and again["seconds"] >= first["seconds"]
     reference = compared / "train" / "confidence_one_minus_max_p" / "round_1" / "dataset"
     for name in ("dataset", "labels"):
         got = pd.concat(pd.read_parquet(f) for f in data_files(round_dir / name))
