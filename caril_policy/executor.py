@@ -73,12 +73,17 @@ def add_executor_arguments(parser) -> None:
 
 
 def executor_from_args(args) -> Executor:
-    """The executor the command line asks for, refused before any work if it cannot run."""
-    if args.ray_address is not None and args.executor != "ray":
+    """The executor the command line asks for (``--executor``, ``--ray-address``)."""
+    return make_executor(args.executor, args.ray_address)
+
+
+def make_executor(name: str, ray_address: str | None) -> Executor:
+    """The executor ``name`` at ``ray_address``, refused before any work if it cannot run."""
+    if ray_address is not None and name != "ray":
         raise UsageError("--ray-address needs --executor ray")
-    if args.executor == "ray" and not ray_installed():
+    if name == "ray" and not ray_installed():
         raise UsageError(f"--executor ray needs Ray, which is not installed here: {INSTALL}")
-    return Executor(args.executor, args.ray_address)
+    return Executor(name, ray_address)
 
 
 def ray_installed() -> bool:

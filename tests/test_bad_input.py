@@ -20,11 +20,14 @@ from torchvision.models import resnet18
 
 from caril_policy import CarilConfig, CarilPolicy, cli_support
 from caril_policy.cli_support import BrokenFileError, ConfigError
-from caril_policy.data import collect, hub, prepare
+from caril_policy.data.collect import cli as collect
+from caril_policy.data.hub import cli as hub
+from caril_policy.data.hub import transfer
+from caril_policy.data.prepare import cli as prepare
 from caril_policy.dataset_check import check_training_dataset
-from caril_policy.evaluation import calibrate
 from caril_policy.evaluation import cli as eval_cli
-from caril_policy.evaluation.job_pool import Job, run_jobs
+from caril_policy.evaluation.closed_loop.job_pool import Job, run_jobs
+from caril_policy.evaluation.offline import calibrate, temperature
 from caril_policy.sim import World
 from tests.synthetic import pilotnet_policy, write_steering_dataset
 
@@ -209,8 +212,10 @@ def _constant_steering_copy(root: Path, out: Path) -> LeRobotDataset:
 
 
 def test_a_temperature_at_the_search_bound_is_never_written():
-    assert "is the search's bound" in calibrate.fit_problem(0.05) and "nothing written" in calibrate.fit_problem(20.0)
-    assert calibrate.fit_problem(1.3) is None
+    assert "is the search's bound" in temperature.fit_problem(0.05) and "nothing written" in temperature.fit_problem(
+        20.0
+    )
+    assert temperature.fit_problem(1.3) is None
 
 
 # 5. caril-hub pull --overwrite offline keeps the old dataset
@@ -230,7 +235,7 @@ def test_a_failed_pull_overwrite_keeps_the_existing_dataset(dataset, tmp_path, o
     assert hub.main(["pull", "--repo-id", "user/other", "--root", str(root), "--overwrite"]) == 1
     assert "cannot reach the Hub" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in root.rglob("*") if p.is_file()} == before  # not a byte lost
-    assert not hub.staging_root(root).exists()
+    assert not transfer.staging_root(root).exists()
 
 
 # 6. two caril-collect runs into one --output

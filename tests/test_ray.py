@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from caril_policy.data import collect
-from caril_policy.data.shards import staging_dir_for
+from caril_policy.data.collect import cli as collect
+from caril_policy.data.collect.shards import staging_dir_for
 from caril_policy.executor import INSTALL, TEST_KILL_ENV
 from tests.test_data_support import read_table
 
