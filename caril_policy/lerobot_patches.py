@@ -52,6 +52,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from caril_policy.cli_support import BrokenFileError, ConfigError
+
 EMBED_BATCH_SIZE = 256
 LEROBOT_TRAIN = "lerobot.scripts.lerobot_train"
 
@@ -303,8 +305,6 @@ def install_one_line_config_errors() -> bool:
     import draccus.parsers.decoding as decoding
     from draccus.utils import DecodingError
 
-    from caril_policy.cli_support import ConfigError
-
     def around(original, *types):
         decode = original(*types)
 
@@ -414,7 +414,6 @@ def install_lerobot_eval_world_check() -> bool:
     from lerobot.configs.eval import EvalPipelineConfig
 
     def check(_, config) -> None:
-        from caril_policy.cli_support import BrokenFileError, ConfigError
         from caril_policy.sim.lerobot_env import CarilDrivingEnvConfig
 
         if _is_caril(config) and config.policy.pretrained_path is not None:

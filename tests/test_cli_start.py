@@ -67,6 +67,8 @@ DEFERRED = {
     ("caril_policy/data/prepare/cli.py", "caril_policy.data.prepare.runner"),
     ("caril_policy/data/hub/cli.py", "caril_policy.data.hub"),
     ("caril_policy/lerobot_patches.py", "caril_policy.configuration_caril"),
+    ("caril_policy/lerobot_patches.py", "caril_policy.dataset_check"),
+    ("caril_policy/lerobot_patches.py", "caril_policy.modeling_caril"),
     ("caril_policy/lerobot_patches.py", "caril_policy.frame_cache"),
     ("caril_policy/lerobot_patches.py", "caril_policy.sim.lerobot_env"),
     ("caril_policy/configuration_caril.py", "caril_policy.sim.world"),
