@@ -46,9 +46,9 @@ def run(*command, env: dict | None = None) -> tuple[float, str]:
 def trained_run(work: Path, episodes: int, steps: int) -> Path:
     """A lerobot-train output_dir on a small recording of the training roads."""
     python = sys.executable
-    run(python, "-m", "caril_policy.data.collect", "--output", work / "raw", "--scenarios", "train", "--episodes",
+    run(python, "-m", "caril_policy.data.collect.cli", "--output", work / "raw", "--scenarios", "train", "--episodes",
         episodes, "--max-steps", 80, "--image-size", 64, "--steering-range", 30, "--workers", 2)  # fmt: skip
-    run(python, "-m", "caril_policy.data.prepare", "--input", work / "raw", "--output", work / "prepared",
+    run(python, "-m", "caril_policy.data.prepare.cli", "--input", work / "raw", "--output", work / "prepared",
         "--train-towns", "", "--split-towns", "train")  # fmt: skip
     run(BIN / "lerobot-train", f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
         f"--dataset.root={work / 'prepared' / 'train'}", f"--output_dir={work / 'train'}", f"--steps={steps}",

@@ -22,7 +22,7 @@ from caril_policy import CarilConfig, CarilPolicy, cli_support
 from caril_policy.cli_support import BrokenFileError, ConfigError
 from caril_policy.data.collect import cli as collect
 from caril_policy.data.hub import cli as hub
-from caril_policy.data.hub import transfer
+from caril_policy.data.hub import pulls, transfer
 from caril_policy.data.prepare import cli as prepare
 from caril_policy.dataset_check import check_training_dataset
 from caril_policy.evaluation import cli as eval_cli
@@ -230,7 +230,7 @@ def offline(monkeypatch):
 def test_a_failed_pull_overwrite_keeps_the_existing_dataset(dataset, tmp_path, offline, capsys):
     root = tmp_path / "pulled"
     shutil.copytree(dataset.root, root)
-    hub.record_pull(root, "user/caril-raw", "v3.0")
+    pulls.record_pull(root, "user/caril-raw", "v3.0")
     before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
     assert hub.main(["pull", "--repo-id", "user/other", "--root", str(root), "--overwrite"]) == 1
     assert "cannot reach the Hub" in capsys.readouterr().err
@@ -248,7 +248,7 @@ COLLECT = ["--towns", "town_a", "--routes", "straight,one_turn", "--episodes", "
 def test_a_second_caril_collect_into_a_running_ones_output_is_refused_as_running(tmp_path, capsys):
     out = tmp_path / "raw"
     first = subprocess.Popen(
-        [sys.executable, "-m", "caril_policy.data.collect", "--output", str(out), *COLLECT],
+        [sys.executable, "-m", "caril_policy.data.collect.cli", "--output", str(out), *COLLECT],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

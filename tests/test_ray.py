@@ -113,9 +113,9 @@ def collected(tmp_path_factory) -> Path:
 def trained(tmp_path_factory) -> Path:
     """One tiny training run (2 steps) on a tiny collection: what caril-eval evaluates."""
     work = tmp_path_factory.mktemp("trained")
-    run("caril_policy.data.collect", "--output", work / "raw", "--scenarios", "train", "--episodes", 4,
+    run("caril_policy.data.collect.cli", "--output", work / "raw", "--scenarios", "train", "--episodes", 4,
         "--max-steps", 40, "--image-size", 64, "--steering-range", 30, "--workers", 2)  # fmt: skip
-    run("caril_policy.data.prepare", "--input", work / "raw", "--output", work / "prepared", "--train-towns", "",
+    run("caril_policy.data.prepare.cli", "--input", work / "raw", "--output", work / "prepared", "--train-towns", "",
         "--split-towns", "train")  # fmt: skip
     train = subprocess.run(
         [str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
@@ -149,7 +149,7 @@ def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_res
     out = tmp_path / "tiny"
     always = {TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"}  # the third episode's worker dies on every try
     args = ["--output", out, *COLLECT, "--executor", "ray", "--ray-address", ray_address]
-    failed = run("caril_policy.data.collect", *args, env={**os.environ, **always}, check=False)
+    failed = run("caril_policy.data.collect.cli", *args, env={**os.environ, **always}, check=False)
     assert failed.returncode == 1, failed.stderr[-3000:]
     assert "episode 2 (town_a one_turn" in failed.stderr and "Ray worker was lost 3 times" in failed.stderr
     staging = staging_dir_for(out)
@@ -157,7 +157,7 @@ def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_res
     kept = sorted(p.name for p in (staging / "shards").iterdir())
     # Episode 2 starts when a CPU frees, so one episode at least has finished (and is kept) before it fails.
     assert "episode-000002" not in kept and 1 <= len(kept) <= 3
-    resumed = run("caril_policy.data.collect", *args, "--resume")
+    resumed = run("caril_policy.data.collect.cli", *args, "--resume")
     assert f"{len(kept)} of 4 episodes already recorded, {4 - len(kept)} to go" in resumed.stdout
     same_dataset(collected, out)
     assert not staging.exists()
@@ -190,7 +190,7 @@ def test_caril_dagger_on_ray_runs_its_chains_side_by_side_with_the_local_runs_re
     "module, args",
     [
         ("caril_policy.evaluation.cli", ["--checkpoint", "none", "--output", "{out}"]),
-        ("caril_policy.data.collect", ["--output", "{out}", *COLLECT]),
+        ("caril_policy.data.collect.cli", ["--output", "{out}", *COLLECT]),
         ("caril_policy.dagger.cli", ["--checkpoint", "none", "--dataset", "none", "--output", "{out}"]),
     ],
 )
