@@ -2,9 +2,10 @@
 
 The names below load on first use, so the ``caril-*`` commands start without torch or LeRobot.
 :func:`register` (run when LeRobot imports the plugin ``lerobot_policy_caril``) registers the "caril"
-policy, the "exponential_decay" LR scheduler, the driving world's gym id and its LeRobot env type
-``caril_driving``; importing :mod:`caril_policy.configuration_caril` alone registers the policy and the
-scheduler, :mod:`caril_policy.sim.lerobot_env` the env.
+policy, the "exponential_decay" LR scheduler, the driving world's gym id, its LeRobot env type
+``caril_driving`` and the ``caril_expert`` teleoperator (the world's expert behind ``caril-rover-sim``);
+importing :mod:`caril_policy.configuration_caril` alone registers the policy and the scheduler,
+:mod:`caril_policy.sim.lerobot_env` the env.
 """
 
 import importlib
@@ -24,9 +25,11 @@ __all__ = [*_EXPORTS, "register"]
 
 
 def register() -> None:
-    """Register the policy, the scheduler and the driving env with LeRobot (and the env with gymnasium)."""
+    """Register the policy, the scheduler, the driving env and the expert teleoperator with LeRobot (and the env
+    with gymnasium)."""
     importlib.import_module("caril_policy.configuration_caril")
     importlib.import_module("caril_policy.sim.lerobot_env")
+    importlib.import_module("caril_policy.rover.config_caril_expert")
 
 
 def __getattr__(name: str):

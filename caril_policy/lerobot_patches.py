@@ -26,10 +26,23 @@ Evaluation: :func:`install_lerobot_eval_world_check` (run when LeRobot imports t
 ``lerobot-eval`` refuse, while it parses its flags, to drive a CARIL policy in a ``caril_driving`` world
 with another steering range, image size or camera than it was trained with (unless
 ``--env.allow_world_mismatch=true``); every other pairing of policy and env runs as LeRobot ships it.
-The only patch that changes behaviour rather than speed.
+
+The rover (LeRobot's ``earthrover_mini_plus`` robot), both installed when LeRobot imports the plugin:
+
+* :func:`install_earthrover_sdk_url`: the robot's ``__init__`` hardcodes ``http://localhost:8000`` and never
+  reads ``config.sdk_url``; followed by setting it from the config, ``--robot.sdk_url`` works (its default is
+  that same URL, so nothing changes without the flag).
+* :func:`install_lerobot_rollout_rover_features`: ``lerobot-rollout`` keeps only robot features named
+  ``*.pos`` / ``*.vel``, so the rover's ``linear_velocity`` / ``angular_velocity`` action and its telemetry
+  (what ``lerobot-record`` stores as ``observation.state``) are dropped and no action can reach it; inside
+  ``lerobot-rollout``, ``build_rollout_context`` is rebuilt from its own source with those two filters also
+  keeping every scalar feature of an ``earthrover_mini_plus``.
+
+These three change behaviour; the others only speed.
 """
 
 from __future__ import annotations
+import __future__
 
 import contextlib
 import functools
@@ -39,6 +52,7 @@ import inspect
 import logging
 import shutil
 import sys
+import types
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -46,6 +60,7 @@ from pathlib import Path
 
 EMBED_BATCH_SIZE = 256
 LEROBOT_TRAIN = "lerobot.scripts.lerobot_train"
+LEROBOT_ROLLOUT = "lerobot.scripts.lerobot_rollout"
 
 
 @dataclass(frozen=True)
@@ -87,6 +102,10 @@ PINNED: dict[str, tuple[PinnedSource, ...]] = {
         PinnedSource("lerobot.datasets.io_utils:hf_transform_to_torch", "9cd552f68db899c9"),
     ),
     "eval_world_check": (PinnedSource("lerobot.configs.eval:EvalPipelineConfig.__post_init__", "5e0b2b6e2ea219ff"),),
+    "earthrover_sdk_url": (
+        PinnedSource("lerobot.robots.earthrover_mini_plus:EarthRoverMiniPlus.__init__", "e33fdb7f23f52e30"),
+    ),
+    "rollout_rover_features": (PinnedSource("lerobot.rollout.context:build_rollout_context", "a2d8af4e4b2fad47"),),
 }
 
 
@@ -234,12 +253,12 @@ def hf_datasets_cache(path: Path) -> Iterator[Path]:
 # training
 
 
-def _lerobot_train_module():
-    """``lerobot.scripts.lerobot_train`` when this process runs it (as ``lerobot-train`` or ``-m``)."""
+def _script_module(name: str = LEROBOT_TRAIN):
+    """The LeRobot script module ``name`` when this process runs it (as its console script or ``-m``)."""
     main = sys.modules.get("__main__")
-    if getattr(getattr(main, "__spec__", None), "name", None) == LEROBOT_TRAIN:
+    if getattr(getattr(main, "__spec__", None), "name", None) == name:
         return main
-    return sys.modules.get(LEROBOT_TRAIN)
+    return sys.modules.get(name)
 
 
 def _follow(owner, name: str, patch: str, after) -> bool:
@@ -265,7 +284,7 @@ def _follow(owner, name: str, patch: str, after) -> bool:
 def install_lerobot_train_frame_cache() -> bool:
     """Inside ``lerobot-train``, wrap its ``make_train_eval_datasets`` so that a CARIL policy's datasets
     get a decoded-frame cache (:func:`caril_policy.frame_cache.attach_frame_cache`). True if installed."""
-    module = _lerobot_train_module()
+    module = _script_module(LEROBOT_TRAIN)
     if module is None or not hasattr(module, "make_train_eval_datasets"):
         return False
 
@@ -305,3 +324,70 @@ def install_lerobot_eval_world_check() -> bool:
             config.env.check_policy(config.policy)
 
     return _follow(EvalPipelineConfig, "__post_init__", "eval_world_check", check)
+
+
+# ----------------------------------------------------------------------------------------------
+# the rover
+
+ROVER_ROBOTS = frozenset({"earthrover_mini_plus"})  # robots whose every scalar feature is state or action
+# (LeRobot's line, CARIL's line) in build_rollout_context
+ROLLOUT_FILTERS = (
+    (
+        'if isinstance(v, tuple) or (v is float and k.endswith((".pos", ".vel")))',
+        'if isinstance(v, tuple) or (v is float and (k.endswith((".pos", ".vel")) or robot.name in _CARIL_ROVERS))',
+    ),
+    (
+        'action_features_hw = {k: v for k, v in robot.action_features.items() if k.endswith((".pos", ".vel"))}',
+        "action_features_hw = {k: v for k, v in robot.action_features.items() "
+        'if k.endswith((".pos", ".vel")) or robot.name in _CARIL_ROVERS}',
+    ),
+)
+
+
+def install_earthrover_sdk_url() -> bool:
+    """Follow ``EarthRoverMiniPlus.__init__`` by ``self.sdk_base_url = config.sdk_url`` (see the module docs).
+    True if installed."""
+    from lerobot.robots.earthrover_mini_plus import EarthRoverMiniPlus
+
+    def apply(_, robot, config, *args) -> None:
+        robot.sdk_base_url = config.sdk_url.rstrip("/")
+
+    return _follow(EarthRoverMiniPlus, "__init__", "earthrover_sdk_url", apply)
+
+
+def install_lerobot_rollout_rover_features() -> bool:
+    """Inside ``lerobot-rollout``, replace ``build_rollout_context`` (in ``lerobot.rollout.context``, the
+    ``lerobot.rollout`` package and the script) by a function compiled from its own source with the two feature
+    filters of :data:`ROLLOUT_FILTERS` widened for :data:`ROVER_ROBOTS` (same file and line numbers, so
+    tracebacks and ``inspect`` show LeRobot's code). True if installed."""
+    script = _script_module(LEROBOT_ROLLOUT)
+    if script is None or not hasattr(script, "build_rollout_context"):
+        return False
+    import lerobot.rollout
+    import lerobot.rollout.context as context
+
+    if getattr(context.build_rollout_context, "_caril_patch", None) == "rollout_rover_features":
+        return True
+    if not patch_applies("rollout_rover_features"):
+        return False
+    original = context.build_rollout_context
+    source = inspect.getsource(original)
+    for lerobot_line, caril_line in ROLLOUT_FILTERS:
+        if source.count(lerobot_line) != 1:  # cannot happen with the pinned source; never patch blindly
+            return False
+        source = source.replace(lerobot_line, caril_line)
+    padded = "\n" * (original.__code__.co_firstlineno - 1) + source
+    compiled: dict = {}
+    flags = __future__.annotations.compiler_flag
+    code = compile(padded, inspect.getsourcefile(original), "exec", flags=flags, dont_inherit=True)
+    exec(code, dict(vars(context)), compiled)
+    context._CARIL_ROVERS = ROVER_ROBOTS
+    built = compiled["build_rollout_context"]
+    patched = types.FunctionType(built.__code__, vars(context), original.__name__, original.__defaults__)
+    patched.__kwdefaults__, patched.__doc__ = original.__kwdefaults__, original.__doc__
+    patched.__qualname__, patched.__annotations__ = original.__qualname__, original.__annotations__
+    patched._caril_patch = "rollout_rover_features"
+    for owner in (context, lerobot.rollout, script):
+        owner.build_rollout_context = patched
+    logging.getLogger(__name__).debug("lerobot-rollout: earthrover features kept")
+    return True

@@ -1,14 +1,22 @@
 """Entry point LeRobot imports by distribution name; all the code lives in `caril_policy`.
 
-Importing it registers the "caril" policy, the "exponential_decay" scheduler and the ``caril_driving``
-env, and, inside ``lerobot-train``, adds the decoded-frame cache to CARIL's training datasets, and makes
-``lerobot-eval`` refuse a driving world the CARIL policy was not trained in
-(:mod:`caril_policy.lerobot_patches`).
+Importing it registers the "caril" policy, the "exponential_decay" scheduler, the ``caril_driving`` env and the
+``caril_expert`` teleoperator, and (:mod:`caril_policy.lerobot_patches`): inside ``lerobot-train``, adds the
+decoded-frame cache to CARIL's training datasets; makes ``lerobot-eval`` refuse a driving world the CARIL policy
+was not trained in; makes the ``earthrover_mini_plus`` robot honour ``--robot.sdk_url``; and inside
+``lerobot-rollout``, keeps that robot's action and telemetry features.
 """
 
 from caril_policy import register
-from caril_policy.lerobot_patches import install_lerobot_eval_world_check, install_lerobot_train_frame_cache
+from caril_policy.lerobot_patches import (
+    install_earthrover_sdk_url,
+    install_lerobot_eval_world_check,
+    install_lerobot_rollout_rover_features,
+    install_lerobot_train_frame_cache,
+)
 
 register()
 install_lerobot_train_frame_cache()
 install_lerobot_eval_world_check()
+install_earthrover_sdk_url()
+install_lerobot_rollout_rover_features()

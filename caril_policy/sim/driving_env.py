@@ -38,7 +38,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from caril_policy.sim.camera import BirdEyeCamera, FrontCamera, make_camera
 from caril_policy.sim.expert import OrnsteinUhlenbeckNoise, expert_steering
 from caril_policy.sim.roads import Route, RouteSpec, route_from_spec, town_route
-from caril_policy.sim.world import World
+from caril_policy.sim.world import MAX_SPEED, World
 
 ENV_ID = "caril/Driving-v0"
 SIMULATION_FREQUENCY = 20  # [Hz]
@@ -146,6 +146,13 @@ class CarilDrivingEnv(gym.Env):
         self.road.vehicles = [self.vehicle]
         self._steps = 0
         return self._observe(), self._info(applied_action=math.nan, disturbance=0.0)
+
+    def set_speed(self, speed: float) -> None:
+        """Drive the next steps at ``speed`` [m/s], from 0 to the world's MAX_SPEED, instead of the world's
+        constant speed (the rover SDK server's linear command); a reset restores the world's speed."""
+        if not (math.isfinite(speed) and 0.0 <= speed <= MAX_SPEED):
+            raise ValueError(f"speed must be in [0, {MAX_SPEED}] m/s, got {speed!r}")
+        self.vehicle.speed = float(speed)
 
     def step(self, action):
         reward, terminated, truncated, info = self._simulate(action)
