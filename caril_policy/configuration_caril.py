@@ -1,5 +1,6 @@
 """CarilConfig: the LeRobot configuration of the CARIL dual-head steering policy (registered as "caril")."""
 
+import copy
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -8,11 +9,14 @@ from huggingface_hub.utils import HFValidationError, validate_repo_id
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES
+from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from caril_policy.backbones import BACKBONES, IMAGENET, PAPER_FROZEN_UNITS, check_weights
 from caril_policy.cli_support import BrokenFileError, ConfigError
 from caril_policy.correction import CORRECTION_MODES
 from caril_policy.scheduler import ExponentialDecaySchedulerConfig
+
+FRONT_CAMERA = f"{OBS_IMAGES}.front"  # the camera chosen among several when image_key is unset
 
 
 @PreTrainedConfig.register_subclass("caril")
@@ -22,9 +26,18 @@ class CarilConfig(PreTrainedConfig):
 
     Inputs and outputs:
         image_key: The camera feature to drive from. ``None`` uses the one image feature the dataset
-            declares (any name, e.g. ``observation.images.front`` or ``observation.image``); set it when
-            the dataset has several cameras. Other input features are ignored.
-        The action must be one steering value in action units (see :mod:`caril_policy.steering`).
+            declares (any name, e.g. ``observation.images.front`` or ``observation.image``), or of several
+            cameras the front one (``observation.images.front``, as LeRobot's EarthRover robot records it);
+            set it to choose another. Other cameras are ignored.
+        use_state: Feed ``observation.state`` (normalised, MEAN_STD) to the heads beside the image features
+            [False: the paper drives from the image alone and ignores any state].
+        steering_action: The name of the steering dimension of a multi-dimensional action (matched against
+            the dataset's ``action`` feature ``names``, e.g. ``"angular_velocity"`` for LeRobot's EarthRover
+            robot): that dimension is classified and corrected; the others are regressed plainly by a head
+            of their own (MSE, weighted by ``regression_loss_weight``, in action units). ``None``: the action
+            must be one steering value. Steering is in action units (see :mod:`caril_policy.steering`).
+        action_feature_names: The names of the action's dimensions; LeRobot's ``make_policy`` fills it from the
+            dataset (and ``lerobot-rollout`` orders the robot's action by it).
 
     Encoder and heads:
         backbone: ``"resnet50"`` [paper], ``"resnet18"`` or ``"pilotnet"`` (small CNN for CPU training).
@@ -76,6 +89,9 @@ class CarilConfig(PreTrainedConfig):
     )
 
     image_key: str | None = None
+    use_state: bool = False
+    steering_action: str | None = None
+    action_feature_names: list[str] | None = None
 
     backbone: str = "resnet50"
     pretrained_backbone_weights: str | None = IMAGENET
@@ -190,8 +206,25 @@ class CarilConfig(PreTrainedConfig):
                 f"(input features: {list(self.input_features or {})})"
             )
         if len(images) > 1:
-            raise ValueError(f"several image features {images}; choose one with --policy.image_key")
+            if FRONT_CAMERA in images:
+                return FRONT_CAMERA
+            raise ValueError(
+                f"several image features {images} and none is {FRONT_CAMERA}: choose the camera to drive from "
+                "with --policy.image_key=<one of them>"
+            )
         return images[0]
+
+    @property
+    def action_dim(self) -> int:
+        """The number of action dimensions (1: steering alone)."""
+        return int(self.output_features[ACTION].shape[0])
+
+    @property
+    def steering_index(self) -> int:
+        """The position of the steering in the action (0 for a 1-D action; see ``steering_action``)."""
+        if self.steering_action is None:
+            return 0
+        return list(self.action_feature_names).index(self.steering_action)
 
     def trained_world(self, fallback=None):
         """The :class:`~caril_policy.sim.world.World` the policy was trained in, or ``None`` when the
@@ -216,15 +249,53 @@ class CarilConfig(PreTrainedConfig):
         return recorded.replace(**changes)
 
     def validate_features(self) -> None:
+        """Check the dataset's features against the config: one (3, H, W) camera to drive from, an action whose
+        steering dimension is known (see ``steering_action``) and ``observation.state`` when ``use_state``.
+        Raises ``ValueError`` naming the flag that chooses."""
         image_shape = self.image_features[self.image_feature_key].shape
         if len(image_shape) != 3 or image_shape[0] != 3:
             raise ValueError(f"expected a (3, H, W) RGB image feature, got shape {tuple(image_shape)}")
         action = (self.output_features or {}).get(ACTION)
-        if action is None or action.type is not FeatureType.ACTION or tuple(action.shape) != (1,):
-            shape = None if action is None else tuple(action.shape)
+        shape = None if action is None else tuple(action.shape)
+        if action is None or action.type is not FeatureType.ACTION or len(shape) != 1 or shape[0] < 1:
+            raise ValueError(f"CARIL needs a 1-dimensional action vector holding the steering, got shape {shape}")
+        names = self.action_feature_names
+        if names is not None and len(names) != shape[0]:
+            raise ValueError(f"action_feature_names {names} do not match the action's shape {shape}")
+        if self.steering_action is None and shape != (1,):
             raise ValueError(
-                f"CARIL predicts one steering value: the action must be 1-dimensional steering, got shape {shape}"
+                f"CARIL predicts one steering value: the action must be 1-dimensional steering, got shape {shape} "
+                f"(names {names}); or name its steering dimension with --policy.steering_action=<name>"
             )
+        if self.steering_action is not None:
+            if names is None:
+                raise ValueError(
+                    f"--policy.steering_action={self.steering_action}: the dataset's action feature names no "
+                    "dimensions (its 'names' in meta/info.json), so the steering cannot be found"
+                )
+            if self.steering_action not in names:
+                raise ValueError(
+                    f"--policy.steering_action={self.steering_action} is not a dimension of the action; its "
+                    f"dimensions: {', '.join(map(str, names))}"
+                )
+        if self.use_state and self.robot_state_feature is None:
+            raise ValueError(
+                "--policy.use_state=true but the dataset has no observation.state feature; set it to false"
+            )
+
+    def check_dataset(self, features: dict[str, dict]) -> None:
+        """:meth:`validate_features` against a dataset's feature dict (``meta/info.json``'s ``features``, as
+        ``make_policy`` would give them), before any policy is built; this config is left unchanged."""
+        policy_features = dataset_to_policy_features(features)
+        probe = copy.copy(self)
+        probe.output_features = {k: ft for k, ft in policy_features.items() if ft.type is FeatureType.ACTION}
+        probe.input_features = self.input_features or {
+            k: ft for k, ft in policy_features.items() if k not in probe.output_features
+        }
+        names = (features.get(ACTION) or {}).get("names")
+        if probe.action_feature_names is None and names is not None:
+            probe.action_feature_names = list(names)
+        probe.validate_features()
 
     def get_optimizer_preset(self) -> AdamConfig:
         return AdamConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)

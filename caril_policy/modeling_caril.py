@@ -1,10 +1,11 @@
 """CarilPolicy: the LeRobot-facing policy around :class:`CarilNet`, the dual-head steering network.
 
-``select_action`` returns (B, 1) steering in the dataset's action units, corrected by Algorithm 1 when
-``config.correction_enabled``. After each call, ``policy.last_step`` (a :class:`CarilStep`) holds that
-step's raw regression, class probabilities and the :class:`~caril_policy.correction.CorrectionResult`
-(confidence, entropy, case, bins, corrected value), so evaluation loops and live displays read the very
-numbers the action was decided with.
+``select_action`` returns (B, action_dim) in the dataset's action units: the steering (the whole action, or
+the ``config.steering_action`` dimension of a multi-dimensional one) corrected by Algorithm 1 when
+``config.correction_enabled``, the other dimensions as their own head regresses them. After each call,
+``policy.last_step`` (a :class:`CarilStep`) holds that step's raw regression, class probabilities and the
+:class:`~caril_policy.correction.CorrectionResult` (confidence, entropy, case, bins, corrected value), so
+evaluation loops and live displays read the very numbers the action was decided with.
 """
 
 import contextvars
@@ -14,11 +15,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from caril_policy.backbones import build_encoder
-from caril_policy.caril_metadata import caril_metadata_path, read_caril_metadata
+from caril_policy.caril_metadata import check_not_a_stripped_caril_dataset, read_dataset_record
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.correction import CorrectionResult, correct_steering
 from caril_policy.processor_caril import check_image
@@ -43,7 +44,12 @@ def _mlp(in_features: int, dims: list[int], dropout: float) -> nn.Sequential:
 
 
 class CarilNet(nn.Module):
-    """Image -> (regression (B,), class logits (B, N)): encoder, shared FC layers, two heads."""
+    """Image (and state) -> (regression (B,), class logits (B, N)): encoder, shared FC layers, two heads.
+
+    With ``config.use_state`` the state vector joins the shared features before the heads; a
+    multi-dimensional action gets a third head, :attr:`action_head`, regressing its other dimensions
+    (:meth:`forward_all`). A 1-D action without state builds exactly the paper's network.
+    """
 
     def __init__(self, config: CarilConfig, load_backbone_weights: bool = True):
         super().__init__()
@@ -51,23 +57,38 @@ class CarilNet(nn.Module):
         weights = config.pretrained_backbone_weights if load_backbone_weights else None
         self.encoder = build_encoder(config.backbone, image_shape, weights, config.frozen_backbone_units)
         self.trunk = _mlp(self.encoder.out_features, config.fc_dims, config.dropout)
+        head_in = config.fc_dims[-1] + (config.robot_state_feature.shape[0] if config.use_state else 0)
         self.regression_head = nn.Sequential(
-            _mlp(config.fc_dims[-1], [config.head_dim], config.dropout), nn.Linear(config.head_dim, 1)
+            _mlp(head_in, [config.head_dim], config.dropout), nn.Linear(config.head_dim, 1)
         )
         self.classification_head = nn.Sequential(
-            _mlp(config.fc_dims[-1], [config.head_dim], config.dropout),
+            _mlp(head_in, [config.head_dim], config.dropout),
             nn.Linear(config.head_dim, config.num_bins),
         )
+        self.action_head = None  # created last, so a 1-D policy's parameters are drawn as before
+        if config.action_dim > 1:
+            self.action_head = nn.Sequential(
+                _mlp(head_in, [config.head_dim], config.dropout), nn.Linear(config.head_dim, config.action_dim - 1)
+            )
 
-    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, images: Tensor, state: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        regression, logits, _ = self.forward_all(images, state)
+        return regression, logits
+
+    def forward_all(self, images: Tensor, state: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Regression (B,), logits (B, N) and the other action dimensions (B, action_dim - 1) (``None`` for a
+        1-D action); ``state`` (B, S) is used when the network was built with ``use_state``."""
         features = self.trunk(self.encoder(images))
-        return self.regression_head(features).squeeze(-1), self.classification_head(features)
+        if state is not None:
+            features = torch.cat([features, state.reshape(features.shape[0], -1).to(features.dtype)], dim=1)
+        others = None if self.action_head is None else self.action_head(features)
+        return self.regression_head(features).squeeze(-1), self.classification_head(features), others
 
 
 @dataclass(frozen=True)
 class CarilStep:
     """One ``select_action`` call: model-unit regression (B,), probabilities (B, N), the correction and
-    the returned action (B, 1) in action units."""
+    the returned action (B, action_dim) in action units."""
 
     regression: Tensor
     probs: Tensor
@@ -81,12 +102,17 @@ class CarilPolicy(PreTrainedPolicy):
     config_class = CarilConfig
     name = "caril"
 
-    def __init__(self, config: CarilConfig, dataset_meta=None, **kwargs):
+    def __init__(self, config: CarilConfig, dataset_meta=None, dataset_stats=None, **kwargs):
         super().__init__(config)
+        if config.action_feature_names is None and dataset_meta is not None:
+            names = dataset_meta.features.get(ACTION, {}).get("names")
+            config.action_feature_names = None if names is None else list(names)
         config.validate_features()
-        _fill_steering_units(config, dataset_meta)
+        _fill_steering_units(config, dataset_meta, dataset_stats)
         self.config = config
         self.image_key = config.image_feature_key
+        self.state_key = OBS_STATE if config.use_state else None
+        self.steering_index = config.steering_index
         self.model = CarilNet(config, load_backbone_weights=not _LOADING_CHECKPOINT.get())
         self.register_buffer("bin_edges", bin_edges(config.num_bins), persistent=False)
         self.last_step: CarilStep | None = None
@@ -113,9 +139,11 @@ class CarilPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """Weighted MSE + cross-entropy loss; logs the MSE, the cross-entropy and the class accuracy."""
-        regression, logits = self.model(batch[self.image_key])
-        # LeRobotDataset yields a (1,)-shaped feature as a scalar, so the batch is (B,) or (B, 1).
-        target = to_model_units(batch[ACTION].reshape(-1), self.config.steering_scale)
+        regression, logits, others = self.model.forward_all(batch[self.image_key], self._state(batch))
+        # LeRobotDataset yields a (1,)-shaped feature as a scalar, so a 1-D action's batch is (B,) or (B, 1).
+        action = batch[ACTION]
+        steering = action.reshape(-1) if others is None else action[:, self.steering_index]
+        target = to_model_units(steering, self.config.steering_scale)
         labels = steering_to_bin(target, self.bin_edges)
         mse = F.mse_loss(regression, target, reduction="none")
         cross_entropy = F.cross_entropy(logits, labels, reduction="none")
@@ -125,11 +153,22 @@ class CarilPolicy(PreTrainedPolicy):
             "cross_entropy": cross_entropy.mean().item(),
             "accuracy": (logits.argmax(dim=1) == labels).float().mean().item(),
         }
+        if others is not None:
+            other_mse = F.mse_loss(others, self._other_dims(action), reduction="none").mean(dim=1)
+            loss = loss + self.config.regression_loss_weight * other_mse
+            info["mse_other_actions"] = other_mse.mean().item()
         return (loss if reduction == "none" else loss.mean()), info
+
+    def _state(self, batch: dict[str, Tensor]) -> Tensor | None:
+        return None if self.state_key is None else batch[self.state_key]
+
+    def _other_dims(self, action: Tensor) -> Tensor:
+        """The columns of a (B, action_dim) action other than the steering."""
+        return torch.cat([action[:, : self.steering_index], action[:, self.steering_index + 1 :]], dim=1)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """A chunk of one action, (B, 1, 1)."""
+        """A chunk of one action, (B, 1, action_dim)."""
         return self.select_action(batch).unsqueeze(1)
 
     @torch.no_grad()
@@ -143,7 +182,8 @@ class CarilPolicy(PreTrainedPolicy):
         temperature: float | None = None,
         **kwargs,
     ) -> Tensor:
-        """Steering (B, 1) in action units; the step's diagnostics go to ``self.last_step``.
+        """The action (B, action_dim) in action units, the steering corrected; the step's diagnostics go to
+        ``self.last_step``.
 
         ``correction``, ``mode`` and ``temperature`` override ``config.correction_enabled`` /
         ``_mode`` / ``_temperature`` for this call (an evaluator's arm chooses how the policy acts
@@ -156,7 +196,7 @@ class CarilPolicy(PreTrainedPolicy):
             self.eval()
         images = batch[self.image_key]
         check_image(images, self.image_key, self.config.image_features[self.image_key].shape)
-        regression, logits = self.model(images)
+        regression, logits, others = self.model.forward_all(images, self._state(batch))
         probs = (logits / (self.config.correction_temperature if temperature is None else temperature)).softmax(dim=1)
         result = correct_steering(
             regression,
@@ -172,6 +212,9 @@ class CarilPolicy(PreTrainedPolicy):
         enabled = self.config.correction_enabled if correction is None else correction
         steering = result.steering if enabled else regression
         action = to_action_units(steering, self.config.steering_scale).unsqueeze(1)
+        if others is not None:
+            i = self.steering_index
+            action = torch.cat([others[:, :i], action, others[:, i:]], dim=1)
         self.last_step = CarilStep(regression, probs, result, action)
         return action
 
@@ -183,20 +226,25 @@ class CarilPolicy(PreTrainedPolicy):
         return self._generator
 
 
-def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
+def _fill_steering_units(config: CarilConfig, dataset_meta, dataset_stats=None) -> None:
     """Take ``steering_scale`` / ``steering_range_rad`` (and ``world``) from the dataset when unset.
 
-    A CARIL dataset records both in ``meta/caril.json``. Any other LeRobotDataset gets the scale from
-    its action statistics (``q01`` / ``q99`` in ``meta/stats.json``: about 1% of the labels clip at
-    each end, see :func:`~caril_policy.steering.steering_scale_from_quantiles`) and no steering range.
-    ``world`` (the driving world the data were recorded in) comes from ``meta/caril.json`` only. The values
-    end up in the config, hence in every checkpoint's ``config.json``.
+    A CARIL dataset records both (see :func:`~caril_policy.caril_metadata.read_dataset_record`: its
+    ``meta/caril.json``, else the copy in ``meta/info.json`` that LeRobot's dataset tools keep). Any other
+    LeRobotDataset gets the scale from its steering's action statistics (``q01`` / ``q99`` of
+    ``dataset_stats``, else of ``dataset_meta.stats``: about 1% of the labels clip at each end, see
+    :func:`~caril_policy.steering.steering_scale_from_quantiles`) and no steering range. ``world`` (the
+    driving world the data were recorded in) comes from the record only. The values end up in the config,
+    hence in every checkpoint's ``config.json``. A dataset recorded by CARIL whose record was lost is refused.
     """
-    recorded = {}
-    if dataset_meta is not None and caril_metadata_path(dataset_meta.root).is_file():
-        recorded = read_caril_metadata(dataset_meta.root)
-    elif dataset_meta is not None and config.steering_scale is None:
-        recorded = {"steering_scale": _scale_from_action_stats(dataset_meta)}
+    recorded = read_dataset_record(dataset_meta.root) if dataset_meta is not None else None
+    if recorded is None and config.steering_scale is None:
+        if dataset_meta is not None:
+            check_not_a_stripped_caril_dataset(dataset_meta.root)
+        stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+        where = dataset_meta.root if dataset_meta is not None else "the dataset_stats given"
+        recorded = {"steering_scale": _scale_from_action_stats(stats, config.steering_index, where)}
+    recorded = recorded or {}
     if config.world is None and recorded.get("world") is not None:
         config.world = dict(recorded["world"])
     for key in ("steering_scale", "steering_range_rad"):
@@ -206,7 +254,12 @@ def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
         elif value is not None and value != getattr(config, key):
             logging.warning("policy %s=%s differs from the dataset's recorded %s", key, getattr(config, key), value)
     if config.steering_scale is None:
-        where = f"the dataset at {dataset_meta.root}" if dataset_meta is not None else "no dataset was given and it"
+        if dataset_meta is not None:
+            where = f"the dataset at {dataset_meta.root}"
+        elif dataset_stats is not None:
+            where = "the dataset_stats given record no action quantiles and"
+        else:
+            where = "no dataset was given and it"
         raise ValueError(
             f"steering_scale is not set and {where} records none in meta/caril.json (written by caril-collect "
             "and caril-prepare) nor action quantiles in meta/stats.json; pass --policy.steering_scale=<value> "
@@ -214,18 +267,18 @@ def _fill_steering_units(config: CarilConfig, dataset_meta) -> None:
         )
 
 
-def _scale_from_action_stats(dataset_meta) -> float | None:
-    """``steering_scale_from_quantiles`` of the dataset's action ``q01`` / ``q99``, logged; None without them."""
-    stats = (dataset_meta.stats or {}).get(ACTION) or {}
-    if "q01" not in stats or "q99" not in stats:
+def _scale_from_action_stats(stats, index: int, where) -> float | None:
+    """``steering_scale_from_quantiles`` of the steering's action ``q01`` / ``q99``, logged; None without them."""
+    action = (stats or {}).get(ACTION) or {}
+    if "q01" not in action or "q99" not in action:
         return None
-    low, high = (float(torch.as_tensor(stats[q]).reshape(-1)[0]) for q in ("q01", "q99"))
+    low, high = (float(torch.as_tensor(action[q]).reshape(-1)[index]) for q in ("q01", "q99"))
     scale = steering_scale_from_quantiles(low, high)
     logging.info(
         "steering_scale=%g from the action statistics of %s (q01 %.4g, q99 %.4g; about 1%% of the labels clip "
         "at each end): it has no meta/caril.json; pass --policy.steering_scale to choose another",
         scale,
-        dataset_meta.root,
+        where,
         low,
         high,
     )

@@ -94,7 +94,11 @@ def test_tau_of_one_is_allowed():
     ("kwargs", "message"),
     [
         ({"image_keys": ()}, "no image feature was given"),
-        ({"image_keys": (IMAGE, "observation.images.rear")}, "several image features"),
+        (
+            {"image_keys": ("observation.images.left", "observation.images.rear")},
+            r"several image features \['observation.images.left', 'observation.images.rear'\] and none is "
+            r"observation.images.front: choose the camera to drive from with --policy.image_key",
+        ),
         ({"image_keys": (IMAGE,), "image_key": "observation.images.rear"}, "is not an image feature"),
         ({"action_shape": (2,)}, "the action must be 1-dimensional steering, got shape \\(2,\\)"),
         ({"size": 40}, "too small for pilotnet"),
@@ -110,6 +114,7 @@ def test_policy_reads_any_image_key_and_a_chosen_one():
     assert CarilPolicy(config(image_keys=("observation.image",))).image_key == "observation.image"
     two = config(image_keys=(IMAGE, "observation.images.rear"), image_key="observation.images.rear")
     assert CarilPolicy(two).image_key == "observation.images.rear"
+    assert CarilPolicy(config(image_keys=("observation.images.rear", IMAGE))).image_key == IMAGE  # front by default
 
 
 def test_architecture_follows_the_paper():
