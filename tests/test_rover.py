@@ -235,35 +235,48 @@ def test_the_plugin_makes_the_robot_honour_sdk_url(tmp_path):
         rover.disconnect()
 
 
-def test_lerobot_record_with_the_expert_teleoperator_writes_a_dataset_of_the_robots_format(tmp_path):
-    root = tmp_path / "recorded"
-    with rover_server(tmp_path / "log.jsonl"):
-        result = subprocess.run(
-            [
-                str(BIN / "lerobot-record"),
-                "--robot.type=earthrover_mini_plus",
-                f"--robot.calibration_dir={tmp_path / 'calibration'}",
-                "--teleop.type=caril_expert",
-                f"--teleop.calibration_dir={tmp_path / 'teleop'}",
-                "--dataset.repo_id=local/rover_recorded",
-                f"--dataset.root={root}",
-                "--dataset.num_episodes=2",
-                "--dataset.episode_time_s=1",
-                "--dataset.reset_time_s=0",
-                "--dataset.fps=10",
-                "--dataset.single_task=follow the road",
-                "--dataset.video=false",
-                "--dataset.push_to_hub=false",
-                "--play_sounds=false",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=300,
-            env={**os.environ, "OMP_NUM_THREADS": "1"},
-            stdin=subprocess.DEVNULL,
+def run_lerobot(command: str, *args: str) -> subprocess.CompletedProcess:
+    """Run LeRobot's console script ``command`` (no TTY, one torch thread); it must succeed."""
+    result = subprocess.run(
+        [str(BIN / command), *args],
+        capture_output=True,
+        text=True,
+        timeout=400,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stdin=subprocess.DEVNULL,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> tuple[Path, Path, int]:
+    """``lerobot-record`` with the expert teleoperator: 2 episodes of 1 s; (dataset root, server log, steps)."""
+    tmp = tmp_path_factory.mktemp("recorded")
+    with rover_server(tmp / "log.jsonl"):
+        run_lerobot(
+            "lerobot-record",
+            "--robot.type=earthrover_mini_plus",
+            f"--robot.calibration_dir={tmp / 'calibration'}",
+            "--teleop.type=caril_expert",
+            f"--teleop.calibration_dir={tmp / 'teleop'}",
+            "--dataset.repo_id=local/rover_recorded",
+            f"--dataset.root={tmp / 'dataset'}",
+            "--dataset.num_episodes=2",
+            "--dataset.episode_time_s=1",
+            "--dataset.reset_time_s=0",
+            "--dataset.fps=10",
+            "--dataset.single_task=follow the road",
+            "--dataset.video=false",
+            "--dataset.push_to_hub=false",
+            "--play_sounds=false",
         )
-        assert result.returncode == 0, result.stderr[-3000:]
         steps = state()["steps"]
+    return tmp / "dataset", tmp / "log.jsonl", steps
+
+
+def test_lerobot_record_with_the_expert_teleoperator_writes_a_dataset_of_the_robots_format(tmp_path, recorded):
+    root, log_path, steps = recorded
     dataset = LeRobotDataset("local/rover_recorded", root=root)
     probe = robot(tmp_path)
     expected = hw_to_dataset_features(probe.action_features, ACTION, use_video=False)
@@ -278,5 +291,63 @@ def test_lerobot_record_with_the_expert_teleoperator_writes_a_dataset_of_the_rob
     assert np.all(np.abs(actions) <= 1) and np.all(actions[:, 0] > 0)  # the expert drives forward
     first, last = dataset[0]["observation.images.front"], dataset[dataset.num_frames - 1]["observation.images.front"]
     assert not np.array_equal(first.numpy(), last.numpy())
-    log = read_log(tmp_path / "log.jsonl")
+    log = read_log(log_path)
     assert sum(r["event"] == "step" for r in log) == steps and math.isfinite(log[-1]["x"])
+
+
+@pytest.fixture(scope="module")
+def rover_checkpoint(recorded, tmp_path_factory) -> Path:
+    """A CARIL checkpoint from ``lerobot-train`` (1 step) on the recorded rover dataset: two 480x640 cameras, the
+    telemetry state and the 2-D action, steering = angular_velocity."""
+    output = tmp_path_factory.mktemp("train") / "run"
+    run_lerobot(
+        "lerobot-train",
+        "--dataset.repo_id=local/rover_recorded",
+        f"--dataset.root={recorded[0]}",
+        "--dataset.use_imagenet_stats=false",
+        "--policy.type=caril",
+        "--policy.backbone=resnet18",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.steering_action=angular_velocity",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--steps=1",
+        "--batch_size=2",
+        "--num_workers=0",
+        f"--output_dir={output}",
+    )
+    return output / "checkpoints" / "last" / "pretrained_model"
+
+
+@pytest.mark.parametrize("strategy", ["base", "sentry"])
+def test_lerobot_rollout_drives_the_simulated_rover_with_a_caril_checkpoint(tmp_path, rover_checkpoint, strategy):
+    recording = tmp_path / "rollout_rover"
+    dataset_flags = [
+        "--dataset.repo_id=local/rollout_rover",
+        f"--dataset.root={recording}",
+        "--dataset.single_task=follow the road",
+        "--dataset.video=false",
+        "--dataset.push_to_hub=false",
+    ]
+    with rover_server(tmp_path / "log.jsonl"):
+        run_lerobot(
+            "lerobot-rollout",
+            "--robot.type=earthrover_mini_plus",
+            f"--robot.calibration_dir={tmp_path / 'calibration'}",
+            f"--policy.path={rover_checkpoint}",
+            f"--strategy.type={strategy}",
+            "--duration=3",
+            "--fps=10",
+            "--play_sounds=false",
+            *(dataset_flags if strategy == "sentry" else ["--task=follow the road"]),
+        )
+    log = read_log(tmp_path / "log.jsonl")
+    commands = [(r["linear"], r["angular"]) for r in log if r["event"] == "step"]
+    assert commands[-1] == (0.0, 0.0)  # the robot's stop at disconnect
+    driven = commands[:-1]
+    assert len(driven) >= 2 and all(linear != 0.0 or angular != 0.0 for linear, angular in driven)
+    summary = summarize(score_episodes(log))
+    assert summary["steps"] == len(commands) and summary["episodes"] >= 1
+    if strategy == "sentry":  # records while driving, in the robot's format
+        dataset = LeRobotDataset("local/rollout_rover", root=recording)
+        assert dataset.num_frames >= 1 and dataset.features[ACTION]["names"] == ["linear_velocity", "angular_velocity"]
