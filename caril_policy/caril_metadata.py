@@ -146,11 +146,12 @@ def read_dataset_record(root: str | Path) -> dict[str, Any] | None:
     return meta
 
 
-def check_not_a_stripped_caril_dataset(root: str | Path) -> None:
+def check_not_a_stripped_caril_dataset(root: str | Path, alternative: str = "") -> None:
     """Refuse a dataset CARIL recorded (its columns or task strings say so) that holds no CARIL record.
 
     Such a dataset was edited by a tool that drops ``meta/caril.json`` and was written before the record
     travelled in ``meta/info.json``; its steering scale would otherwise be guessed from its statistics.
+    ``alternative`` ends the message with another way out (e.g. a flag that sets the scale).
     """
     root = Path(root)
     try:
@@ -163,10 +164,10 @@ def check_not_a_stripped_caril_dataset(root: str | Path) -> None:
         return
     evidence = f"its columns {', '.join(columns[:3])}" if columns else "its caril-collect task strings"
     raise ValueError(
-        f"{root} was recorded by CARIL ({evidence}) but holds no CARIL record: {CARIL_META_FILE} is missing "
+        f"{root} was recorded by CARIL ({evidence}) but holds no CARIL record: {CARIL_META_FILE} not found "
         "(LeRobot's dataset tools do not copy it) and meta/info.json has none; write it back from the dataset "
-        f"it was made from with `python -m caril_policy.data.adopt {root} --source <original dataset>`, or pass "
-        "--policy.steering_scale=<value>"
+        f"it was made from with `python -m caril_policy.data.adopt {root} --source <original dataset>`"
+        + (f", or {alternative}" if alternative else "")
     )
 
 

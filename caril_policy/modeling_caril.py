@@ -138,7 +138,8 @@ class CarilPolicy(PreTrainedPolicy):
         self._generator: torch.Generator | None = None
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """Weighted MSE + cross-entropy loss; logs the MSE, the cross-entropy and the class accuracy."""
+        """Weighted MSE + cross-entropy loss on the steering (plus ``regression_loss_weight`` x the MSE of the
+        other action dimensions); logs the MSEs, the cross-entropy and the class accuracy."""
         regression, logits, others = self.model.forward_all(batch[self.image_key], self._state(batch))
         # LeRobotDataset yields a (1,)-shaped feature as a scalar, so a 1-D action's batch is (B,) or (B, 1).
         action = batch[ACTION]
@@ -240,7 +241,7 @@ def _fill_steering_units(config: CarilConfig, dataset_meta, dataset_stats=None) 
     recorded = read_dataset_record(dataset_meta.root) if dataset_meta is not None else None
     if recorded is None and config.steering_scale is None:
         if dataset_meta is not None:
-            check_not_a_stripped_caril_dataset(dataset_meta.root)
+            check_not_a_stripped_caril_dataset(dataset_meta.root, "pass --policy.steering_scale=<value>")
         stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
         where = dataset_meta.root if dataset_meta is not None else "the dataset_stats given"
         recorded = {"steering_scale": _scale_from_action_stats(stats, config.steering_index, where)}

@@ -13,7 +13,13 @@ from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.policies.factory import make_policy
 
 from caril_policy import CarilConfig
-from caril_policy.caril_metadata import INFO_FILE, caril_metadata_path, read_caril_metadata, read_dataset_record
+from caril_policy.caril_metadata import (
+    INFO_FILE,
+    caril_metadata_path,
+    read_caril_metadata,
+    read_dataset_record,
+    write_caril_metadata,
+)
 from caril_policy.data import adopt
 from caril_policy.sim.world import World
 from caril_policy.steering import steering_scale_from_quantiles
@@ -42,8 +48,6 @@ def source(tmp_path_factory) -> Path:
 
 
 def write_caril_record(root: Path) -> None:
-    from caril_policy.caril_metadata import write_caril_metadata
-
     write_caril_metadata(root, {**read_caril_metadata(root), "steering_scale": RECORDED_SCALE, "world": WORLD})
 
 
@@ -87,6 +91,9 @@ def test_lerobot_edit_dataset_keeps_the_record_and_training_takes_the_recorded_s
         policy = make_policy(policy_config(), ds_meta=meta)
         assert policy.config.steering_scale == RECORDED_SCALE
         assert policy.config.steering_range_rad == 0.5 and policy.config.world == WORLD
+    # The full meta/caril.json (caril-hub card wants it) can be written back from a source with the same record.
+    assert adopt.main([str(edited), "--source", str(source)]) == 0
+    assert read_caril_metadata(edited)["collection"] == read_caril_metadata(source)["collection"]
 
 
 def test_lerobot_train_on_an_edited_dataset_takes_the_recorded_scale(source, tmp_path):
@@ -132,7 +139,7 @@ def test_an_edited_dataset_without_any_record_is_refused_until_adopted(source, t
     assert read_dataset_record(edited)["world"] == WORLD  # and the record travels from now on
     with pytest.raises(SystemExit):
         adopt.main([str(edited), "--source", str(source)])
-    assert "already has a CARIL record" in capsys.readouterr().err
+    assert "already has its meta/caril.json; nothing to adopt" in capsys.readouterr().err
 
 
 def test_adopt_refuses_a_source_of_another_shape_and_a_source_without_record(source, tmp_path, capsys):
@@ -160,3 +167,17 @@ def test_caril_json_and_info_record_disagreeing_is_refused(source, tmp_path):
     caril_metadata_path(copy).write_text(json.dumps({**meta, "steering_scale": 4.0}))
     with pytest.raises(ValueError, match=r"disagree on 'steering_scale' \(4\.0 vs 1\.25\)"):
         make_policy(policy_config(), ds_meta=LeRobotDatasetMetadata("local/copy", root=copy))
+
+
+def test_lerobot_refuses_to_merge_datasets_recorded_with_other_steering_units(source, tmp_path):
+    other = tmp_path / "other"
+    edit("--repo_id=local/src", f"--root={source}", "--new_repo_id=local/other", f"--new_root={other}",
+         "--operation.type=delete_episodes", "--operation.episode_indices=[0]")  # fmt: skip
+    write_caril_metadata(other, {**read_dataset_record(other), "steering_scale": 2.0})
+    result = subprocess.run(
+        [str(BIN / "lerobot-edit-dataset"), "--repo_id=local/m", "--new_repo_id=local/m",
+         f"--new_root={tmp_path / 'm'}", "--operation.type=merge", "--operation.repo_ids=['local/src', 'local/other']",
+         f"--operation.roots=['{source}', '{other}']"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode != 0 and "Same features is expected" in result.stderr

@@ -7,21 +7,27 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 
 from caril_policy import CarilConfig, CarilPolicy, correct_steering
-from caril_policy.steering import bin_edges, steering_scale_from_quantiles
+from caril_policy.caril_metadata import read_caril_metadata, read_dataset_record
+from caril_policy.data import prepare
+from caril_policy.data.lerobot_io import read_columns
+from caril_policy.steering import bin_edges, choose_steering_scale, steering_scale_from_quantiles
 from tests.rover_dataset import ROVER_ACTION_NAMES, write_rover_dataset
 from tests.synthetic import write_steering_dataset
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 FRONT, REAR = "observation.images.front", "observation.images.rear"
 OBSERVATION = (FRONT, REAR, OBS_STATE)
+ROVER_TOWN = "drive_the_rover_along_the_road"  # caril-prepare's town of the task "drive the rover along the road"
 
 
 def lerobot_train(dataset_root: Path, output: Path, *flags: str) -> subprocess.CompletedProcess:
@@ -210,3 +216,49 @@ def test_the_policy_reads_the_steering_scale_from_dataset_stats_like_make_policy
     )
     with pytest.raises(ValueError, match="the dataset_stats given record no action quantiles"):
         CarilPolicy(plain(), dataset_stats={ACTION: {"mean": torch.zeros(1)}})
+
+
+def test_caril_prepare_balances_on_the_steering_and_mirrors_only_it(rover, tmp_path, capsys):
+    """A lerobot-record dataset (no CARIL record, its own task string): the task is the town, the scale is
+    chosen from the steering labels, and a mirrored copy negates the angular velocity only."""
+    args = ["--steering-action", "angular_velocity", "--train-towns", "", "--split-towns", ROVER_TOWN]
+    with pytest.raises(SystemExit):
+        prepare.main(["--input", str(rover.root), "--output", str(tmp_path / "refused"), *args])
+    assert "--flip train: --input" in capsys.readouterr().err and not (tmp_path / "refused").exists()
+    with pytest.raises(SystemExit):
+        prepare.main(["--input", str(rover.root), "--output", str(tmp_path / "x"), "--flip", "none"])
+    assert "2-dimensional action (linear_velocity, angular_velocity); name its steering with --steering-action" in (
+        capsys.readouterr().err
+    )
+
+    stateless = write_rover_dataset(tmp_path / "stateless", state=False)
+    out = tmp_path / "prepared"
+    assert prepare.main(["--input", str(stateless.root), "--output", str(out), "--seed", "1", *args]) == 0
+    angular = torch.tensor(read_columns(stateless.root, [ACTION])[ACTION].tolist())[:, 1]
+    train = LeRobotDataset("local/train", root=out / "train")
+    caril = read_caril_metadata(out / "train")
+    assert caril["steering_scale"] == choose_steering_scale(angular) and caril["steering_range_rad"] is None
+    assert caril["steering_action"] == "angular_velocity"
+    assert read_dataset_record(out / "train")["steering_action"] == "angular_velocity"  # travels in info.json too
+    assert train.meta.features[ACTION]["names"] == ROVER_ACTION_NAMES and REAR in train.meta.features
+    columns = read_columns(out / "train", [ACTION, "source.flipped", "source.episode_index", "source.frame_index"])
+    source_actions = read_columns(stateless.root, [ACTION, "episode_index", "frame_index"])
+    keys = zip(source_actions["episode_index"], source_actions["frame_index"], strict=True)
+    row_of = {(int(e), int(f)): row for row, (e, f) in enumerate(keys)}
+    by_frame = {key: source_actions[ACTION][row] for key, row in row_of.items()}
+    flipped = columns["source.flipped"].reshape(-1)
+    assert flipped.any() and (~flipped).any()
+    for action, mirrored, episode, frame in zip(
+        columns[ACTION], flipped, columns["source.episode_index"], columns["source.frame_index"], strict=True
+    ):
+        original = by_frame[(int(episode), int(frame))]
+        assert action[0] == original[0]  # linear velocity kept
+        assert action[1] == (-original[1] if mirrored else original[1])  # angular velocity negated when mirrored
+    mirrored_row = int(np.flatnonzero(flipped)[0])
+    source_row = row_of[
+        (int(columns["source.episode_index"][mirrored_row]), int(columns["source.frame_index"][mirrored_row]))
+    ]
+    for camera in (FRONT, REAR):
+        assert torch.equal(train[mirrored_row][camera], stateless[source_row][camera].flip(-1))  # reversed left-right
+    policy = make_policy(rover_config(steering_action="angular_velocity"), ds_meta=train.meta)
+    assert policy.config.steering_scale == caril["steering_scale"]

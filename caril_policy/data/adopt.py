@@ -5,7 +5,9 @@ written by this version carry what the policy needs in ``meta/info.json`` too, s
 as they are (see :mod:`caril_policy.caril_metadata`); one written before that, edited, is refused by training
 until this command gives it the record of the dataset it was made from: the source's steering scale and
 range, world and collection settings, with the edited dataset's own frame and episode counts and an
-``adopted_from`` note. The source's label statistics describe other frames and are not copied.
+``adopted_from`` note. The source's label statistics describe other frames and are not copied. An edited
+copy that kept its record in ``meta/info.json`` can be adopted too (``caril-hub card`` wants the full
+``meta/caril.json``), from a source with the same record.
 """
 
 from __future__ import annotations
@@ -57,15 +59,17 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
     except ValueError as error:
         raise UsageError(str(error)) from None
     if record is None:
-        raise UsageError(f"--source {args.source} holds no CARIL record ({CARIL_META_FILE}) either")
-    if present is not None:
+        raise UsageError(f"--source {args.source} holds no CARIL record ({CARIL_META_FILE} or {INFO_FILE})")
+    if caril_metadata_path(args.dataset).is_file():
+        raise UsageError(f"DATASET {args.dataset} already has its {CARIL_META_FILE}; nothing to adopt")
+    if present is not None and any(present.get(key) != record.get(key) for key in RECORD_KEYS):
         raise UsageError(
-            f"DATASET {args.dataset} already has a CARIL record ({present.get('record_source', CARIL_META_FILE)})"
+            f"DATASET {args.dataset}'s record in {INFO_FILE} differs from --source's: it was not made from "
+            f"{args.source}"
         )
     info, source_info = (json.loads((root / INFO_FILE).read_text()) for root in (args.dataset, args.source))
-    for key in ("fps",):
-        if info.get(key) != source_info.get(key):
-            raise UsageError(f"DATASET has {key} {info.get(key)}, --source {source_info.get(key)}: not made from it")
+    if info.get("fps") != source_info.get("fps"):
+        raise UsageError(f"DATASET has fps {info.get('fps')}, --source {source_info.get('fps')}: not made from it")
     action, source_action = (i["features"].get("action") or {} for i in (info, source_info))
     for key in ("dtype", "shape", "names"):
         if action.get(key) != source_action.get(key):

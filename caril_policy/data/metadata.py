@@ -51,6 +51,7 @@ PAPER_SCALE = 4.0
 
 IMAGE_KEY_PREFIX = "observation.images."
 ACTION_KEY = "action"
+STATE_KEY = "observation.state"
 EXECUTED_ACTION_KEY = "executed_action"
 POSE_KEY = "ground_truth.pose"
 LANE_KEY = "ground_truth.lane"

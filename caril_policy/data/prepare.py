@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import sys
 import time
@@ -45,16 +46,18 @@ from typing import Any
 
 import numpy as np
 
+from caril_policy.caril_metadata import check_not_a_stripped_caril_dataset, read_dataset_record
 from caril_policy.cli_support import HelpFormatter, UsageError, parse_and_validate
 from caril_policy.data.frame_selection import balance, split_episodes
 from caril_policy.data.lerobot_io import dataset_problem, read_columns, remove_dataset_dir
 from caril_policy.data.metadata import (
     ACTION_KEY,
     DEFAULT_NUM_BINS,
+    MIRRORED_COMPONENTS,
+    STATE_KEY,
     camera_keys,
     parse_task,
     provenance_features,
-    read_caril_metadata,
     write_caril_metadata,
 )
 from caril_policy.data.prepare_summary import build_summary, print_summary, split_caril
@@ -111,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--num-bins", type=int, default=DEFAULT_NUM_BINS, help="number of steering classes")
     parser.add_argument(
+        "--steering-action",
+        default=None,
+        help="the steering dimension of a multi-dimensional action, by its name in the action feature's names "
+        "(e.g. angular_velocity for LeRobot's EarthRover robot); only it is balanced on and negated when mirrored",
+    )
+    parser.add_argument(
         "--flip",
         choices=("train", "all", "none"),
         default="train",
@@ -137,10 +146,12 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
     if problem:
         raise UsageError(f"--input: {problem}")
     try:
-        source_caril = read_caril_metadata(args.input)
-    except (FileNotFoundError, ValueError) as error:
+        source_caril = read_dataset_record(args.input)
+        if source_caril is None:  # a dataset of another recorder (lerobot-record), or a stripped CARIL one
+            check_not_a_stripped_caril_dataset(args.input)
+    except ValueError as error:
         raise UsageError(f"--input: {error}") from None
-    if source_caril.get("kind") == "prepared":
+    if source_caril is not None and source_caril.get("kind") == "prepared":
         raise UsageError(f"--input {args.input} is already a prepared split; pass the raw dataset")
 
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -151,10 +162,16 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
     cameras = camera_keys(features)
     if not cameras:
         raise UsageError(f"--input {args.input} has no image feature")
-    if ACTION_KEY not in features or tuple(features[ACTION_KEY]["shape"]) != (1,):
-        raise UsageError(f"--input {args.input} needs a steering 'action' feature of shape (1,)")
+    steering_action = args.steering_action or (source_caril or {}).get("steering_action")
+    steering_index = _steering_index(args.input, features.get(ACTION_KEY), steering_action)
     if any(key in features for key in provenance_features()):
         raise UsageError(f"--input {args.input} already has provenance columns: it is a prepared dataset")
+    if args.flip != "none" and STATE_KEY in features:
+        raise UsageError(
+            f"--flip {args.flip}: --input {args.input} has an observation.state, and which of its values change "
+            "sign in a mirrored world (lateral acceleration, yaw rate, heading, ...) is the robot's to say; "
+            "pass --flip none"
+        )
 
     episode_towns: dict[int, str] = {}
     episode_tasks: dict[int, str] = {}
@@ -165,7 +182,9 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         try:
             town, route = parse_task(tasks[0])
         except ValueError as error:
-            raise UsageError(f"--input: episode {index}: {error}") from None
+            if source_caril is not None:
+                raise UsageError(f"--input: episode {index}: {error}") from None
+            town, route = _task_town(tasks[0]), ""  # another recorder's task: the task is the town
         episode_towns[int(index)] = town
         episode_routes[int(index)] = route
         episode_tasks[int(index)] = tasks[0]
@@ -207,8 +226,14 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
     if output.resolve() == args.input.resolve() or args.input.resolve() in output.resolve().parents:
         raise UsageError("--output must not be the input dataset or inside it")
 
+    if source_caril is None:
+        source_caril = _chosen_record(args.input, steering_index, steering_action)
+    elif steering_action is not None:
+        source_caril = {**source_caril, "steering_action": steering_action}
     base_repo_id = args.output_repo_id or f"{repo_id}_prepared"
     return {
+        "steering_index": steering_index,
+        "mirrored_components": {**MIRRORED_COMPONENTS, ACTION_KEY: (steering_index,)},
         "input": args.input,
         "repo_id": repo_id,
         "output": output,
@@ -233,6 +258,50 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _steering_index(root: Path, action: dict | None, steering_action: str | None) -> int:
+    """The position of the steering in the ``action`` feature: 0 for a 1-D action, else ``--steering-action``'s."""
+    if action is None or len(action["shape"]) != 1:
+        raise UsageError(f"--input {root} needs an 'action' vector feature holding the steering")
+    names = list(action.get("names") or [])
+    if steering_action is None:
+        if tuple(action["shape"]) != (1,):
+            raise UsageError(
+                f"--input {root} has a {action['shape'][0]}-dimensional action ({', '.join(map(str, names))}); name "
+                "its steering with --steering-action <name>"
+            )
+        return 0
+    if steering_action not in names:
+        raise UsageError(
+            f"--steering-action {steering_action} is not a dimension of --input's action; its dimensions: "
+            f"{', '.join(map(str, names)) or 'unnamed'}"
+        )
+    return names.index(steering_action)
+
+
+def _task_town(task: str) -> str:
+    """The town name of an episode whose task is not a CARIL one: its task, letters, digits, '_' and '-' kept."""
+    return re.sub(r"[^A-Za-z0-9_\-]+", "_", task.strip()).strip("_") or "task"
+
+
+def _chosen_record(root: Path, steering_index: int, steering_action: str | None) -> dict[str, Any]:
+    """The record of a dataset CARIL did not record: the steering scale chosen from its labels as caril-collect
+    chooses it (:func:`~caril_policy.steering.choose_steering_scale`), no steering range (its steering need not
+    be an angle), no world."""
+    import torch
+
+    from caril_policy.steering import choose_steering_scale
+
+    action = read_columns(root, [ACTION_KEY])[ACTION_KEY]
+    steering = np.asarray(action.tolist(), dtype=np.float32).reshape(len(action), -1)[:, steering_index]
+    return {
+        "kind": "adopted",
+        "steering_scale": choose_steering_scale(torch.from_numpy(steering)),
+        "steering_scale_rule": "caril-prepare: the largest candidate scale clipping at most 2% of the labels",
+        "steering_range_rad": None,
+        "steering_action": steering_action,
+    }
+
+
 def _is_prepare_output(path: Path) -> bool:
     return (path / "summary.json").is_file() or all((path / split / "meta" / "info.json").is_file() for split in SPLITS)
 
@@ -248,7 +317,8 @@ def run(plan: dict[str, Any]) -> dict[str, Any]:
     num_bins = plan["num_bins"]
     edges = bin_edges(num_bins)
     columns = read_columns(plan["input"], [ACTION_KEY, "episode_index", "frame_index", "index"])
-    action = columns[ACTION_KEY].astype(np.float32).reshape(-1)
+    values = columns[ACTION_KEY]
+    action = np.asarray(values.tolist(), dtype=np.float32).reshape(len(values), -1)[:, plan["steering_index"]]
     labels = steering_labels(torch.from_numpy(action), scale, edges).numpy()
     towns = np.array([plan["episode_towns"][int(e)] for e in columns["episode_index"]])
 

@@ -9,7 +9,6 @@ import numpy as np
 from caril_policy.data.metadata import (
     CARIL_META_FORMAT,
     COLUMN_DOCS,
-    MIRRORED_COMPONENTS,
     class_histogram,
     label_summary,
 )
@@ -62,7 +61,7 @@ def build_summary(plan, columns, labels, in_used_towns, keep, splits, results, c
         "drop_saturated": plan["drop_saturated"],
         "dropped_saturated_frames": dropped_saturated,
         "flip": plan["flip"],
-        "mirrored_columns": {k: list(v) for k, v in MIRRORED_COMPONENTS.items()},
+        "mirrored_columns": {k: list(v) for k, v in plan["mirrored_components"].items()},
         "seed": plan["seed"],
         "splits": per_split,
     }
@@ -81,8 +80,13 @@ def split_caril(plan: dict, split: str, summary: dict, result: dict) -> dict:
         "kind": "prepared",
         "split": split,
         "steering_scale": scale,
-        "steering_range_rad": float(source["steering_range_rad"]),
-        "steering_range_deg": float(source.get("steering_range_deg", math.degrees(source["steering_range_rad"]))),
+        "steering_range_rad": None if source["steering_range_rad"] is None else float(source["steering_range_rad"]),
+        "steering_range_deg": (
+            None
+            if source["steering_range_rad"] is None
+            else float(source.get("steering_range_deg", math.degrees(source["steering_range_rad"])))
+        ),
+        "steering_action": source.get("steering_action"),
         "num_bins": plan["num_bins"],
         "frames": result["frames"],
         "episodes": result["episodes"],

@@ -9,7 +9,6 @@ import numpy as np
 
 from caril_policy.data.metadata import (
     ACTION_KEY,
-    MIRRORED_COMPONENTS,
     SOURCE_EPISODE_KEY,
     SOURCE_FLIPPED_KEY,
     SOURCE_FRAME_KEY,
@@ -25,8 +24,8 @@ def flips(flip: str, split: str) -> bool:
     return flip == "all" or (flip == "train" and split == "train")
 
 
-def _mirror_value(key: str, value: np.ndarray) -> np.ndarray:
-    components = MIRRORED_COMPONENTS.get(key)
+def _mirror_value(key: str, value: np.ndarray, mirrored_components: dict[str, tuple[int, ...]]) -> np.ndarray:
+    components = mirrored_components.get(key)
     if components is None:
         return value
     value = value.copy()
@@ -100,11 +99,11 @@ def write_split(
                     frame[key] = np.ascontiguousarray(image[:, ::-1]) if mirrored else image
                 for key in value_keys:
                     value = _feature_value(features[key], batch[key][j])
-                    frame[key] = _mirror_value(key, value) if mirrored else value
+                    frame[key] = _mirror_value(key, value, plan["mirrored_components"]) if mirrored else value
                 frame[SOURCE_EPISODE_KEY] = np.array([source_episode], dtype=np.int64)
                 frame[SOURCE_FRAME_KEY] = np.array([int(columns["frame_index"][i])], dtype=np.int64)
                 frame[SOURCE_FLIPPED_KEY] = np.array([mirrored], dtype=bool)
-                actions.append(frame[ACTION_KEY])
+                actions.append(frame[ACTION_KEY][[plan["steering_index"]]])
                 dataset.add_frame(frame)
             dataset.save_episode()
             frames_total += len(selected)
