@@ -23,6 +23,14 @@ c) **flip**: each kept frame of a flipped split gets a mirrored copy (``--flip t
    right after its source episode, in the same split.
 d) **provenance**: ``source.episode_index``, ``source.frame_index`` and ``source.flipped`` columns.
 
+Datasets of a robot's shape (LeRobot's EarthRover: a 2-D action, a state, several cameras): the steering
+is the ``--steering-action`` dimension of the action (balanced on, and alone negated in a mirrored copy;
+every camera is mirrored); a dataset with ``observation.state`` is refused unless ``--flip none``, since which
+state values change sign in a mirrored world is the robot's to say. A dataset CARIL did not record (no
+record in ``meta/caril.json`` or ``meta/info.json``; ``lerobot-record``'s) gets its steering scale chosen from
+its steering labels (``choose_steering_scale``), no steering range and no world, and an episode whose task
+is not a caril-collect task string is in the town named by its task.
+
 Balanced episodes are frame SUBSETS of the source episodes: their ``timestamp`` / ``frame_index``
 count the kept frames, not time. That is fine for a single-frame policy like CARIL, not for a
 temporal one (use ``source.frame_index`` or skip balancing there).
