@@ -203,7 +203,7 @@ class RoverWorld:
             self.steps += 1
             self._episode_steps += 1
             self._max_offset = max(self._max_offset, abs(info["lateral_offset"]))
-            pose = self._pose(info)
+            pose = self._pose()
             self._write(
                 event="step",
                 episode=self.episode,
@@ -245,15 +245,15 @@ class RoverWorld:
             seed=seed,
             length_m=self.env.route_length,
             max_steps=self.env.max_steps,
-            **self._pose(info),
+            **self._pose(),
         )
 
     def _show(self, observation: dict) -> None:
         self._front = observation["pixels"][self.world.camera]
         self._front_jpeg = self._rear_jpeg = None
 
-    def _pose(self, info: dict | None = None) -> dict[str, Any]:
-        vehicle, point = self.env.vehicle, self.env.vehicle.route_point
+    def _pose(self) -> dict[str, Any]:
+        vehicle, point, env = self.env.vehicle, self.env.vehicle.route_point, self.env
         return {
             "x": float(vehicle.position[0]),
             "y": float(vehicle.position[1]),
@@ -262,7 +262,7 @@ class RoverWorld:
             "lateral_offset": float(point.lateral),
             "progress": float(point.progress),
             "progress_fraction": min(max(point.progress / self.env.route_length, 0.0), 1.0),
-            "off_road": bool(info["off_road"]) if info else False,
+            "off_road": abs(point.lateral) > env.route.lane_width / 2 + env.lane_margin,  # the env's rule
         }
 
     def _write(self, **record) -> None:
