@@ -4,6 +4,7 @@ is refused until ``python -m caril_policy.data.adopt`` writes the record back.""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -73,6 +74,18 @@ def run_operation(operation: str, source: Path, out: Path) -> list[Path]:
     return [out / name if name else out for name in outputs]
 
 
+@pytest.fixture(scope="module")
+def deleted(source, tmp_path_factory) -> Path:
+    """``source`` less its episode 0, by ``lerobot-edit-dataset --operation.type=delete_episodes``."""
+    (edited,) = run_operation("delete_episodes", source, tmp_path_factory.mktemp("deleted") / "edited")
+    return edited
+
+
+def copy_of(dataset: Path, tmp_path: Path) -> Path:
+    shutil.copytree(dataset, tmp_path / "edited")
+    return tmp_path / "edited"
+
+
 def policy_config(**overrides) -> CarilConfig:
     kwargs = {"backbone": "pilotnet", "pretrained_backbone_weights": None, "device": "cpu", "push_to_hub": False}
     return CarilConfig(**{**kwargs, **overrides})
@@ -96,8 +109,8 @@ def test_lerobot_edit_dataset_keeps_the_record_and_training_takes_the_recorded_s
     assert read_caril_metadata(edited)["collection"] == read_caril_metadata(source)["collection"]
 
 
-def test_lerobot_train_on_an_edited_dataset_takes_the_recorded_scale(source, tmp_path):
-    (edited,) = run_operation("delete_episodes", source, tmp_path / "edited")
+def test_lerobot_train_on_an_edited_dataset_takes_the_recorded_scale(deleted, tmp_path):
+    edited = deleted
     result = subprocess.run(
         [str(BIN / "lerobot-train"), "--dataset.repo_id=local/edited", f"--dataset.root={edited}",
          "--dataset.use_imagenet_stats=false", "--policy.type=caril", "--policy.backbone=pilotnet",
@@ -118,8 +131,8 @@ def strip_info_record(root: Path) -> None:
     (root / INFO_FILE).write_text(json.dumps(info, indent=4))
 
 
-def test_an_edited_dataset_without_any_record_is_refused_until_adopted(source, tmp_path, capsys):
-    (edited,) = run_operation("delete_episodes", source, tmp_path / "edited")
+def test_an_edited_dataset_without_any_record_is_refused_until_adopted(source, deleted, tmp_path, capsys):
+    edited = copy_of(deleted, tmp_path)
     strip_info_record(edited)
     assert read_dataset_record(edited) is None
     meta = LeRobotDatasetMetadata("local/edited", root=edited)
@@ -142,13 +155,13 @@ def test_an_edited_dataset_without_any_record_is_refused_until_adopted(source, t
     assert "already has its meta/caril.json; nothing to adopt" in capsys.readouterr().err
 
 
-def test_adopt_refuses_a_source_of_another_shape_and_a_source_without_record(source, tmp_path, capsys):
+def test_adopt_refuses_a_source_of_another_shape_and_a_source_without_record(source, deleted, tmp_path, capsys):
     other = tmp_path / "other"
     write_raw_dataset(other, towns={"town_a": 1}, frames=4, size=(64, 64), caril=False)
     with pytest.raises(SystemExit):
         adopt.main([str(other), "--source", str(other)])
     assert f"--source {other} holds no CARIL record" in capsys.readouterr().err
-    (edited,) = run_operation("delete_episodes", source, tmp_path / "edited")
+    edited = copy_of(deleted, tmp_path)
     strip_info_record(edited)
     info = json.loads((edited / INFO_FILE).read_text())
     info["fps"] = 5
@@ -159,8 +172,6 @@ def test_adopt_refuses_a_source_of_another_shape_and_a_source_without_record(sou
 
 
 def test_caril_json_and_info_record_disagreeing_is_refused(source, tmp_path):
-    import shutil
-
     copy = tmp_path / "copy"
     shutil.copytree(source, copy)
     meta = json.loads(caril_metadata_path(copy).read_text())
@@ -169,10 +180,8 @@ def test_caril_json_and_info_record_disagreeing_is_refused(source, tmp_path):
         make_policy(policy_config(), ds_meta=LeRobotDatasetMetadata("local/copy", root=copy))
 
 
-def test_lerobot_refuses_to_merge_datasets_recorded_with_other_steering_units(source, tmp_path):
-    other = tmp_path / "other"
-    edit("--repo_id=local/src", f"--root={source}", "--new_repo_id=local/other", f"--new_root={other}",
-         "--operation.type=delete_episodes", "--operation.episode_indices=[0]")  # fmt: skip
+def test_lerobot_refuses_to_merge_datasets_recorded_with_other_steering_units(source, deleted, tmp_path):
+    other = copy_of(deleted, tmp_path)
     write_caril_metadata(other, {**read_dataset_record(other), "steering_scale": 2.0})
     result = subprocess.run(
         [str(BIN / "lerobot-edit-dataset"), "--repo_id=local/m", "--new_repo_id=local/m",
