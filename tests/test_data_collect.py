@@ -87,7 +87,11 @@ def test_dataset_loads_with_lerobot(collected):
     assert features[IMAGE]["dtype"] == "image"
     assert tuple(features[IMAGE]["shape"]) == (32, 32, 3)
     assert features[IMAGE]["names"] == ["height", "width", "channels"]
-    assert features[ACTION_KEY] == {"dtype": "float32", "shape": (1,), "names": ["steering"]}
+    action = dict(features[ACTION_KEY])
+    record = action.pop("info")["caril"]  # the copy of the CARIL record LeRobot's dataset tools keep
+    assert action == {"dtype": "float32", "shape": (1,), "names": ["steering"]}
+    caril = read_caril_metadata(collected)
+    assert record == {key: caril[key] for key in ("steering_scale", "steering_range_rad", "world")}
     for key in (EXECUTED_ACTION_KEY, POSE_KEY, LANE_KEY, PROGRESS_KEY, EXPERT_STEERING_KEY):
         assert features[key]["dtype"] == "float32"
     # the policy sees only the image
