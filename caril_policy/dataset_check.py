@@ -13,10 +13,7 @@ copy LeRobot can load (complete and undamaged), or a Hub it can download from.
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
-
-from lerobot.configs import FeatureType
 
 from caril_policy.backbones import check_encoder
 from caril_policy.configuration_caril import CarilConfig
@@ -26,14 +23,7 @@ from caril_policy.data.lerobot_io import dataset_problem
 def check_training_dataset(config: CarilConfig, features: dict[str, dict]) -> None:
     """Raise a ``ValueError`` (or ``FileNotFoundError`` / ``RuntimeError`` for the backbone weights) naming what
     ``config``'s policy cannot use in a dataset with these LeRobot ``features`` (``meta/info.json``'s)."""
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    probe = copy.copy(config)  # the features go on a copy: make_policy sets the real ones later
-    policy_features = dataset_to_policy_features(features)
-    probe.output_features = {key: ft for key, ft in policy_features.items() if ft.type is FeatureType.ACTION}
-    if not probe.input_features:
-        probe.input_features = {key: ft for key, ft in policy_features.items() if key not in probe.output_features}
-    probe.validate_features()
+    probe = config.check_dataset(features)
     image_shape = tuple(probe.image_features[probe.image_feature_key].shape)
     # A policy loaded from a checkpoint (--policy.path, --resume) takes its weights from there, never these.
     weights = None if probe.pretrained_path is not None else probe.pretrained_backbone_weights

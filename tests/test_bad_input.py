@@ -375,8 +375,8 @@ def test_the_dataset_check_names_what_caril_cannot_use(tmp_path, kind, message):
         save_file(resnet18().state_dict(), tmp_path / "resnet18.safetensors")
         weights = str(tmp_path / "resnet18.safetensors")
         config = CarilConfig(backbone="resnet50", pretrained_backbone_weights=weights, device="cpu")
-    elif kind == "two_cameras":
-        features["observation.images.rear"] = image
+    elif kind == "two_cameras":  # several, none of them the front one
+        features = {"observation.images.left": image, "observation.images.rear": image, "action": features["action"]}
     else:
         features["action"] = {**features["action"], "shape": (2,)}
     with pytest.raises((ValueError, FileNotFoundError), match=message):

@@ -29,7 +29,8 @@ def prepare(plan: dict[str, Any]) -> dict[str, Any]:
     num_bins = plan["num_bins"]
     edges = bin_edges(num_bins)
     columns = read_columns(plan["input"], [ACTION_KEY, "episode_index", "frame_index", "index"])
-    action = columns[ACTION_KEY].astype(np.float32).reshape(-1)
+    values = columns[ACTION_KEY]
+    action = np.asarray(values.tolist(), dtype=np.float32).reshape(len(values), -1)[:, plan["steering_index"]]
     labels = steering_labels(torch.from_numpy(action), scale, edges).numpy()
     towns = np.array([plan["episode_towns"][int(e)] for e in columns["episode_index"]])
 
