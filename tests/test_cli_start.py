@@ -65,6 +65,8 @@ DEFERRED = {
     ("caril_policy/dagger/cli.py", "caril_policy.dagger"),
     ("caril_policy/data/collect/cli.py", "caril_policy.data.collect.runner"),
     ("caril_policy/data/prepare/cli.py", "caril_policy.data.prepare.runner"),
+    ("caril_policy/data/prepare/cli.py", "caril_policy.steering"),
+    ("caril_policy/rover/cli.py", "caril_policy.rover"),
     ("caril_policy/data/hub/cli.py", "caril_policy.data.hub"),
     ("caril_policy/lerobot_patches.py", "caril_policy.configuration_caril"),
     ("caril_policy/lerobot_patches.py", "caril_policy.dataset_check"),

@@ -18,8 +18,8 @@ from safetensors.torch import load_file
 
 from caril_policy import CarilConfig, CarilPolicy, correct_steering
 from caril_policy.caril_metadata import read_caril_metadata, read_dataset_record
-from caril_policy.data import prepare
 from caril_policy.data.lerobot_io import read_columns
+from caril_policy.data.prepare import cli as prepare
 from caril_policy.steering import bin_edges, choose_steering_scale, steering_scale_from_quantiles
 from tests.rover_dataset import ROVER_ACTION_NAMES, write_rover_dataset
 from tests.synthetic import write_steering_dataset

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 from lerobot.teleoperators.config import TeleoperatorConfig
 
+from caril_policy.cli_support import ConfigError
+
 
 @TeleoperatorConfig.register_subclass("caril_expert")
 @dataclass
@@ -26,6 +28,4 @@ class CarilExpertConfig(TeleoperatorConfig):
 
     def __post_init__(self):
         if not self.timeout_s > 0:
-            from caril_policy.cli_support import ConfigError
-
             raise ConfigError(f"--teleop.timeout_s must be positive, got {self.timeout_s}")

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 from highway_env.utils import wrap_to_pi
 
+from caril_policy.data.collect.dart import episode_seed
 from caril_policy.rover import kinematics
 from caril_policy.sim.camera import make_camera
 from caril_policy.sim.driving_env import CarilDrivingEnv
@@ -62,8 +63,6 @@ class Roads:
 
     def episodes(self) -> Iterator[tuple[str, RouteSpec, int]]:
         """Endless ``(name, road, episode seed)``."""
-        from caril_policy.data.dart import episode_seed
-
         for index in itertools.count():
             if self.scenarios is not None:
                 scenario = draw_scenario(self.scenarios, index, self.seed, self.stream)
