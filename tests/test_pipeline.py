@@ -222,7 +222,7 @@ def test_the_report_starts_with_its_answer(pipeline):
     """The first screen names the primary comparison and its verdict, and the rule behind "significant"."""
     results = json.loads((pipeline / "results.json").read_text())
     head = "\n".join((pipeline / "report.md").read_text().splitlines()[:15])
-    assert "**caril vs regression** (primary)" in head and "*Significant* means" in head
+    assert "**caril vs regression** (primary)." in head and "*Significant* means" in head
     assert "Departure rates, " in head
     pair = results["conditions"]["nominal"]["paired"]["caril__vs__regression"]
     assert pair["family"] == "primary" and 0 <= pair["mcnemar_p"] <= pair["p_adjusted"] <= 1
@@ -238,7 +238,7 @@ def test_readme_and_results_pages_are_generated_from_a_run(pipeline, tmp_path):
     readme_cli.main(["--readme", str(readme), "--run", f"demo={pipeline.parent}"])
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("rest\n") and "old numbers" not in text
-    assert "| nominal | " in text and "**caril vs regression** (primary)" in text and "12.5 min" in text
+    assert "| nominal | " in text and "**caril vs regression** (primary)." in text and "12.5 min" in text
     link = "docs/results/demo/departures.png"
     assert link in text and (tmp_path / link).stat().st_size > 10_000
     page = (tmp_path / "docs" / "results" / "demo.md").read_text()

@@ -123,11 +123,17 @@ def primary_findings(conditions: dict) -> list[str]:
         for name, pair in present:
             if _no_discordant(pair):
                 parts["no paired trial differs"].append(name)
+            elif significant(pair):
+                less = a if pair["rescued"] > pair["lost"] else b
+                parts["significant"].append(f"{_pair_numbers(conditions, name, a, b, pair)}: {less} departs less")
             else:
-                verdict = "significant" if significant(pair) else "not significant"
-                parts[verdict].append(_pair_numbers(conditions, name, a, b, pair))
-        said = "; ".join(f"{verdict} in {', '.join(items)}" for verdict, items in parts.items() if items)
-        lines.append(f"- **{a} vs {b}** (primary): {said}.")
+                parts["not significant"].append(_pair_numbers(conditions, name, a, b, pair))
+        said = ". ".join(
+            f"{verdict.capitalize()} in " + (", " if verdict.startswith("no ") else "; in ").join(items)
+            for verdict, items in parts.items()
+            if items
+        )
+        lines.append(f"- **{a} vs {b}** (primary). {said}.")
     return lines
 
 
