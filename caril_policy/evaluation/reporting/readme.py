@@ -55,8 +55,12 @@ def _timing(timing: dict | None) -> str:
     if not timing:
         return ""
     stages = ", ".join(f"{stage} {_minutes(timing[stage])}" for stage in ("collect", "prepare", "train", "evaluate"))
-    install = f" after an install of {_minutes(timing['install'])}" if timing.get("install") else ""
-    return f"Wall time on this machine (2 cores): **{_minutes(timing['total'])}**{install} ({stages})."
+    install = (
+        f", after its install step of {_minutes(timing['install'])} (seconds when `.venv` is already built)"
+        if timing.get("install")
+        else ""
+    )
+    return f"Wall time on this machine (2 cores): **{_minutes(timing['total'])}** ({stages}){install}."
 
 
 def _load(record: Path, name: str) -> dict | None:
@@ -117,6 +121,12 @@ def headline(record: Path, readme_dir: Path) -> str:
             f"| {name} | " + " | ".join(rate_cell(c["arms"][arm]) if arm in c["arms"] else "–" for arm in arms) + " |"
             for name, c in conditions.items()
         ),
+        "",
+        "Arms: "
+        + "; ".join(f"**{arm}**: {results['arms'][arm]}" for arm in arms)
+        + ". Conditions: "
+        + "; ".join(f"**{name}**: {text}" for name, text in results["setup"]["conditions"].items())
+        + ".",
         "",
         *summary(results),
         "",

@@ -127,7 +127,9 @@ def primary_findings(conditions: dict) -> list[str]:
                 less = a if pair["rescued"] > pair["lost"] else b
                 parts["significant"].append(f"{_pair_numbers(conditions, name, a, b, pair)}: {less} departs less")
             else:
-                parts["not significant"].append(_pair_numbers(conditions, name, a, b, pair))
+                runs_disagree = pair.get("p_adjusted", pair["mcnemar_p"]) < ALPHA  # but the run-aware interval has 0
+                why = ": the run-aware interval reaches 0 (the training runs disagree)" if runs_disagree else ""
+                parts["not significant"].append(_pair_numbers(conditions, name, a, b, pair) + why)
         said = ". ".join(
             f"{verdict.capitalize()} in " + (", " if verdict.startswith("no ") else "; in ").join(items)
             for verdict, items in parts.items()
