@@ -67,17 +67,22 @@ def truncate(path: Path, keep: int) -> None:
 # lerobot-train: the user sees `error: <one line>` (exit code 1) before any work
 
 
+CARIL_TRAIN_FLAGS = (  # a small CARIL policy that trains on a CPU without downloads
+    "--policy.type=caril",
+    "--policy.backbone=pilotnet",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.push_to_hub=false",
+    "--policy.device=cpu",
+)
+
+
 def lerobot_train(tmp_path: Path, *flags: str, env: dict[str, str] | None = None) -> str:
     """lerobot-train with a CARIL pilotnet policy and ``flags``; asserts it was refused before any work
     (exit code 1, no traceback, no output directory, no dataset loaded) and returns its one error line."""
     started = time.perf_counter()
     result = command(
         "lerobot-train",
-        "--policy.type=caril",
-        "--policy.backbone=pilotnet",
-        "--policy.pretrained_backbone_weights=null",
-        "--policy.push_to_hub=false",
-        "--policy.device=cpu",
+        *CARIL_TRAIN_FLAGS,
         "--steps=2",
         "--batch_size=2",
         "--num_workers=0",
@@ -433,11 +438,7 @@ def test_lerobot_train_with_an_unreachable_hub_ends_in_one_line(tmp_path):
     """Not marked offline, the Hub is only found unreachable by the download itself: one line, nothing written."""
     result = command(
         "lerobot-train",
-        "--policy.type=caril",
-        "--policy.backbone=pilotnet",
-        "--policy.pretrained_backbone_weights=null",
-        "--policy.push_to_hub=false",
-        "--policy.device=cpu",
+        *CARIL_TRAIN_FLAGS,
         "--dataset.repo_id=someone/nothing",
         f"--output_dir={tmp_path / 'out'}",
         env={"HF_HUB_OFFLINE": "0", "HF_ENDPOINT": "http://127.0.0.1:9", "HF_LEROBOT_HOME": str(tmp_path / "home")},
