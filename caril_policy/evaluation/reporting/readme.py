@@ -30,7 +30,6 @@ from caril_policy.evaluation.reporting.report import (
     handover_findings,
     handover_table,
     paired_table,
-    rate_cell,
     runs_table,
     spread_line,
     summary,
@@ -115,12 +114,7 @@ def headline(record: Path, readme_dir: Path) -> str:
         "Departures (count, rate and 95% Wilson interval over runs x scenarios) of the arms the primary "
         "comparisons name:",
         "",
-        "| condition | " + " | ".join(arms) + " |",
-        "|---|" + "---|" * len(arms),
-        *(
-            f"| {name} | " + " | ".join(rate_cell(c["arms"][arm]) if arm in c["arms"] else "–" for arm in arms) + " |"
-            for name, c in conditions.items()
-        ),
+        *departures_table(conditions, arms),
         "",
         "Arms: "
         + "; ".join(f"**{arm}**: {results['arms'][arm]}" for arm in arms)
