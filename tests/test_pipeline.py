@@ -24,7 +24,7 @@ from caril_policy.evaluation.reporting import readme as readme_cli
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
-CONDITIONS = ("nominal", "paper")
+CONDITIONS = ("nominal", "curvature:1", "paper")
 ARM_NAMES = (
     "caril",
     "caril_expected",
@@ -33,7 +33,9 @@ ARM_NAMES = (
     "classification_only",
     "mc_dropout",
     "ensemble",
+    "expert",
 )
+SHARED = ("ensemble", "expert")  # driven once for both runs
 EVAL_ARGS = ("--conditions", ",".join(CONDITIONS), "--scenarios", 3, "--trials", 1, "--n-points", 50, "--mc-passes", 4)
 
 
@@ -106,7 +108,7 @@ def test_results_hold_every_arm_with_intervals_paired_tests_and_the_old_keys(pip
         assert condition["n_scenarios"] == 3 and condition["n_training_runs"] == 2
         for arm in ARM_NAMES:
             stats = condition["arms"][arm]
-            shared = arm == "ensemble"  # one policy made of both runs: driven once
+            shared = arm in SHARED
             assert stats["n_trials"] == (3 if shared else 6) and 0.0 <= stats["departure_rate"] <= 1.0
             low, high = stats["ci95"]
             assert low <= stats["departure_rate"] <= high
@@ -170,15 +172,43 @@ def test_results_hold_the_hand_over_curve(pipeline):
     assert "Hand-over to the expert" in report and "figures/handover.png" in report
 
 
+def test_results_hold_each_axis_level_its_summary_and_the_primary_tests(pipeline):
+    results = json.loads((pipeline / "results.json").read_text())
+    axis = results["axes"]["curvature"]
+    assert list(axis["levels"]) == ["0", "1"] and axis["summary_levels"] == ["curvature:1"]
+    assert [level["condition"] for level in axis["levels"].values()] == ["nominal", "curvature:1"]
+    for level in axis["levels"].values():
+        assert level["drivable"] is True  # the expert drove it without a departure
+        for arm in ARM_NAMES:
+            entry = level["arms"][arm]
+            assert entry["ci95"][0] <= entry["departure_rate"] <= entry["ci95"][1]
+    for arm in ARM_NAMES:
+        summary = axis["summary"][arm]
+        assert summary["mean_departure_rate"] == results["conditions"]["curvature:1"]["arms"][arm]["departure_rate"]
+        assert summary["ci95"][0] <= summary["mean_departure_rate"] <= summary["ci95"][1]
+    for pair in ("caril__vs__regression", "caril__vs__classification_only"):
+        test = results["primary"][pair]["curvature"]
+        assert {"difference", "ci95", "p_value", "p_adjusted", "family"} <= set(test) and test["family"] == "primary"
+        assert set(results["primary"][pair]) == {"curvature", "nominal", "paper"}  # nominal: not an axis level
+    report = (pipeline / "report.md").read_text()
+    assert "## Shift axes" in report and "### curvature: turn radii scaled" in report
+
+
 def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
     trials = pd.read_csv(pipeline / "trials.csv")
-    # per checkpoint (2): 6 arms x 2 runs x (3 + 3 scenarios), the shared ensemble once, and in nominal only
-    # the hand-over arms (entropy and random per run, ensemble_std shared)
-    assert len(trials) == 2 * (6 * 2 * 6 + 6 + (2 * 2 + 1) * 3)
-    for log in trials["log"]:
+    # per checkpoint (2): 6 arms x 2 runs x 3 conditions x 3 scenarios, the shared ensemble and expert once,
+    # and in nominal only the hand-over arms (entropy and random per run, ensemble_std shared)
+    assert len(trials) == 2 * (6 * 2 * 9 + 2 * 9 + (2 * 2 + 1) * 3)
+    for log, arm in zip(trials["log"], trials["arm"], strict=True):
         steps = pd.read_csv(pipeline / log)
         assert tuple(steps.columns) == STEP_COLUMNS and len(steps) > 0
+        assert steps["expert_steering"].between(-1, 1).all()
+        if arm == "expert":  # the expert's own action is the label: no error, no CARIL diagnostics
+            assert np.allclose(steps["action_error"], 0, atol=1e-6) and steps["case"].isna().all()
+            continue
         assert steps["case"].between(1, 4).all()
+        assert np.allclose(steps["regression_error"], steps["regression"] - steps["expert_steering"])
+        assert np.allclose(steps["class_error"], steps["class_expectation"] - steps["expert_steering"])
     for _, condition in trials.groupby("condition"):
         scenarios = condition.groupby("arm")["scenario"].apply(lambda s: sorted(set(s)))
         assert all(s == scenarios["caril"] for s in scenarios)
@@ -211,7 +241,9 @@ def test_report_and_figures(pipeline):
         assert heading in report
     figures = pipeline / "figures"
     expected = ["confusion_matrix.png", "departures.png", "scenarios.png", "reliability.png", "risk_coverage.png"]
-    expected += ["auroc.png"] + [f"{kind}_{c}.png" for c in CONDITIONS for kind in ("trajectories", "confidence")]
+    stems = [c.replace(":", "_") for c in CONDITIONS]
+    expected += ["auroc.png", "axis_curvature.png"]
+    expected += [f"{kind}_{c}.png" for c in stems for kind in ("trajectories", "confidence")]
     for name in expected:
         assert (figures / name).stat().st_size > 10_000
         assert f"figures/{name}" in report
@@ -224,10 +256,14 @@ def test_the_report_starts_with_its_answer(pipeline):
     head = "\n".join((pipeline / "report.md").read_text().splitlines()[:15])
     assert "**caril vs regression** (primary)." in head and "*Significant* means" in head
     assert "Departure rates, " in head
-    pair = results["conditions"]["nominal"]["paired"]["caril__vs__regression"]
-    assert pair["family"] == "primary" and 0 <= pair["mcnemar_p"] <= pair["p_adjusted"] <= 1
+    pair = results["conditions"]["paper"]["paired"]["caril__vs__regression"]  # paper: no axis level
+    assert pair["family"] == "primary" and 0 <= pair["p_value"] <= pair["p_adjusted"] <= 1
+    assert pair["p_value"] == (pair["run_p"] if pair["run_p"] is not None else pair["mcnemar_p"])
     assert set(pair["departure_difference"]) == {"mean", "ci95"}
-    assert results["conditions"]["nominal"]["paired"]["caril__vs__caril_expected"]["family"] == "secondary"
+    assert results["primary"]["caril__vs__regression"]["paper"]["p_adjusted"] == pair["p_adjusted"]
+    assert results["conditions"]["paper"]["paired"]["caril__vs__caril_expected"]["family"] == "secondary"
+    # at an axis level the primary pair is secondary: the axis' summary is the primary test
+    assert results["conditions"]["curvature:1"]["paired"]["caril__vs__regression"]["family"] == "secondary"
 
 
 def test_readme_and_results_pages_are_generated_from_a_run(pipeline, tmp_path):

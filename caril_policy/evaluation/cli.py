@@ -22,7 +22,7 @@ from caril_policy.evaluation.closed_loop.arm_names import (
     HANDOVER_SCORES,
     MC_PASSES,
 )
-from caril_policy.evaluation.closed_loop.conditions import CONDITIONS, DEFAULT_CONDITIONS
+from caril_policy.evaluation.closed_loop.conditions import AXES, CONDITIONS, DEFAULT_CONDITIONS
 from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE
 from caril_policy.evaluation.closed_loop.route_metrics import DEFAULT_POINTS
 from caril_policy.executor import add_executor_arguments
@@ -90,7 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     world = parser.add_argument_group("the test scenarios")
     world.add_argument(
-        "--conditions", default=",".join(DEFAULT_CONDITIONS), help=f"comma-separated, from {list(CONDITIONS)}"
+        "--conditions",
+        default=",".join(DEFAULT_CONDITIONS),
+        help=f"comma-separated: named conditions {list(CONDITIONS)}, shift axes {list(AXES)} (every level, "
+        "0 = nominal) or single levels <axis>:<level> (docs/evaluation.md)",
     )
     world.add_argument(
         "--scenarios", type=int, default=30, help=f"scenarios per condition of a distribution ({list(DISTRIBUTIONS)})"

@@ -36,6 +36,8 @@ from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
 from caril_policy.sim.camera import BirdEyeCamera, FrontCamera, make_camera
+from caril_policy.sim.corruption import NONE as NO_CORRUPTION
+from caril_policy.sim.corruption import Corruption, make_corruption
 from caril_policy.sim.expert import OrnsteinUhlenbeckNoise, expert_steering
 from caril_policy.sim.roads import Route, RouteSpec, route_from_spec, town_route
 from caril_policy.sim.world import MAX_SPEED, World
@@ -112,6 +114,8 @@ class CarilDrivingEnv(gym.Env):
         self._dt = 1.0 / (self.policy_frequency * self._substeps)
         self.max_steps = int(world.max_steps or default_max_steps(self.route.length, self.speed, self.policy_frequency))
         self.camera = make_camera(world.camera, spec, world.palette, world.image_size)
+        self._corrupts = world.corruption != NO_CORRUPTION  # draws its generator at reset only then
+        self.corruption: Corruption | None = None
         self._video_cameras: tuple[FrontCamera, BirdEyeCamera] | None = None
         self.road = Road(network=self.route.network)
 
@@ -142,6 +146,8 @@ class CarilDrivingEnv(gym.Env):
         self.disturbance = OrnsteinUhlenbeckNoise(
             self.disturbance_theta, self.disturbance_sigma, 1.0 / self.policy_frequency, disturbance_rng
         )
+        corruption_rng = np.random.default_rng(self.np_random.integers(2**63)) if self._corrupts else None
+        self.corruption = make_corruption(self.world.corruption, self.image_size, corruption_rng)
         self.vehicle = RouteVehicle(self.road, self.route, self.route.position(0.0, offset), heading, self.speed)
         self.road.vehicles = [self.vehicle]
         self._steps = 0
@@ -188,6 +194,8 @@ class CarilDrivingEnv(gym.Env):
 
     def _observe(self) -> dict:
         image = self.camera.render(self.vehicle.position, self.vehicle.heading)
+        if self.corruption is not None:
+            image = self.corruption(image)
         return {"pixels": {self.camera_name: image}}
 
     def _info(self, applied_action: float, disturbance: float) -> dict:

@@ -7,6 +7,7 @@ outer edge lines. Every side of every lane is drawn from its highway-env ``LineT
 raster with cv2 every step; drawing happens once per process and (route spec, palette, resolution) while cached.
 """
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -60,10 +61,32 @@ PALETTES: dict[str, Palette] = {
 }
 
 
+MAX_DUSK = 2.0  # how far past dusk a blend may go
+
+
+def palette_colors(palette: str) -> Palette:
+    """The colours of a named palette, or of a blend ``"dusk:<t>"``: the default palette moved a share ``t``
+    (0 to :data:`MAX_DUSK`) of the way to dusk, channel by channel (``t`` > 1 goes on past dusk, darker;
+    clipped to 0-255): the lighting shift axis. Raises a ValueError naming the valid choices otherwise."""
+    if palette in PALETTES:
+        return PALETTES[palette]
+    name, _, share = palette.partition(":")
+    try:
+        t = float(share) if name == "dusk" else math.nan
+    except ValueError:
+        t = math.nan
+    if not 0.0 <= t <= MAX_DUSK:
+        raise ValueError(
+            f"unknown palette {palette!r}; valid choices: {', '.join(PALETTES)} or dusk:<t>, t from 0 to {MAX_DUSK:g}"
+        )
+    day, dusk = PALETTES["default"], PALETTES["dusk"]
+    mix = (1 - t) * np.array(dataclasses.astuple(day)) + t * np.array(dataclasses.astuple(dusk))
+    return Palette(*(tuple(int(v) for v in row) for row in np.clip(np.round(mix), 0, 255)))
+
+
 def check_palette(palette: str) -> None:
-    """Raise a ValueError naming the valid choices for an unknown palette."""
-    if palette not in PALETTES:
-        raise ValueError(f"unknown palette {palette!r}; valid choices: {', '.join(PALETTES)}")
+    """Raise a ValueError naming the valid choices for an unknown palette (see :func:`palette_colors`)."""
+    palette_colors(palette)
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,8 +171,7 @@ def road_raster(spec: RouteSpec, palette: str, pixels_per_metre: float) -> RoadR
 
     Markings are at least one pixel wide, so they stay visible at coarse resolutions.
     """
-    check_palette(palette)
-    colors = PALETTES[palette]
+    colors = palette_colors(palette)
     road = route_from_spec(spec)
     asphalt, markings = _road_polygons(road, max(MARKING_WIDTH, 1.0 / pixels_per_metre))
     to_pixel, (rows, cols) = _raster_frame(np.concatenate(asphalt), pixels_per_metre)

@@ -100,9 +100,16 @@ def _words(*parts: int | str) -> list[int]:
     return [part if isinstance(part, int) else zlib.crc32(part.encode()) for part in parts]
 
 
-def draw_scenario(distribution: str, index: int, base_seed: int = 0, stream: str = "eval") -> Scenario:
-    """Scenario ``index`` of ``distribution`` for ``base_seed`` and ``stream`` (see the module docs)."""
-    spec = check_distribution(distribution)
+def draw_scenario(
+    distribution: str | ScenarioDistribution, index: int, base_seed: int = 0, stream: str = "eval"
+) -> Scenario:
+    """Scenario ``index`` of ``distribution`` for ``base_seed`` and ``stream`` (see the module docs).
+
+    ``distribution`` may be a changed copy of a named one (``dataclasses.replace(DISTRIBUTIONS["train"],
+    radius=(15, 37.5))``, a shift axis' level): the draws follow its name, so scenario ``index`` is the same
+    road with only the changed ranges' values moved (each range is drawn as low + share x width)."""
+    spec = check_distribution(distribution) if isinstance(distribution, str) else distribution
+    distribution = spec.name
     if index < 0 or base_seed < 0:
         raise ValueError(f"index and base_seed must be non-negative, got {index} and {base_seed}")
     sequence = np.random.SeedSequence(_words(base_seed, distribution, stream, index))
@@ -127,7 +134,9 @@ def draw_scenario(distribution: str, index: int, base_seed: int = 0, stream: str
     return Scenario(distribution, index, seed, route)
 
 
-def draw_scenarios(distribution: str, count: int, base_seed: int = 0, stream: str = "eval") -> list[Scenario]:
+def draw_scenarios(
+    distribution: str | ScenarioDistribution, count: int, base_seed: int = 0, stream: str = "eval"
+) -> list[Scenario]:
     """Scenarios 0 .. ``count - 1`` of ``distribution``."""
     return [draw_scenario(distribution, i, base_seed, stream) for i in range(count)]
 

@@ -33,7 +33,10 @@ class World:
     Attributes:
         image_size: Camera image (height, width) [px].
         camera: ``"front"`` (pinhole, driver's view) or ``"bev"`` (bird's-eye, heading up).
-        palette: Colours of the world (``"default"``, ``"dusk"``).
+        palette: Colours of the world (``"default"``, ``"dusk"``, or a blend ``"dusk:<t>"``: see
+            :func:`~caril_policy.sim.raster.palette_colors`).
+        corruption: Camera degradation of every frame the policy sees (``"none"``, ``"blur:2"``, ...: see
+            :mod:`caril_policy.sim.corruption`).
         speed: Constant vehicle speed [m/s].
         policy_frequency: Control steps per second [Hz]; also the dataset's fps.
         steering_range: Steering angle of action +-1 [rad] (caril-collect's automatic choice gives 30 deg).
@@ -48,6 +51,7 @@ class World:
     image_size: tuple[int, int] = (64, 64)
     camera: str = "front"
     palette: str = "default"
+    corruption: str = "none"
     speed: float = 8.0
     policy_frequency: int = 10
     steering_range: float = math.radians(30)
@@ -60,12 +64,14 @@ class World:
 
     def __post_init__(self) -> None:
         from caril_policy.sim.camera import CAMERAS  # the renderers are only needed when a world is made
+        from caril_policy.sim.corruption import parse_corruption
         from caril_policy.sim.raster import check_palette
 
         object.__setattr__(self, "image_size", _check_image_size(self.image_size))
         if self.camera not in CAMERAS:
             raise ValueError(f"unknown camera {self.camera!r}; valid choices: {', '.join(CAMERAS)}")
         check_palette(self.palette)
+        parse_corruption(self.corruption)
         _check_positive(speed=self.speed, steering_range=self.steering_range)
         if self.speed > MAX_SPEED:
             raise ValueError(f"speed must be at most {MAX_SPEED} m/s, got {self.speed!r}")

@@ -1,8 +1,10 @@
 """Stage 5 of caril-eval, statistics: each checkpoint's results: the offline quality, the closed-loop
-failure prediction, and per condition every arm with intervals and the compared pairs (multiplicity-adjusted)."""
+failure prediction, per condition every arm with intervals and the compared pairs, per shift axis its levels and
+summaries, and the primary comparisons (every p-value multiplicity-adjusted)."""
 
 import pandas as pd
 
+from caril_policy.evaluation.analysis.axes import axes_results
 from caril_policy.evaluation.analysis.statistics import adjust_pairs
 from caril_policy.evaluation.closed_loop.arm_names import SHARED_RUN
 from caril_policy.evaluation.closed_loop.experiment import condition_results
@@ -24,10 +26,15 @@ def analyse(evaluation: Evaluation) -> None:
             "uncertainty": quality["uncertainty"],
             "temperature": quality["temperature"],
             "failure_prediction": failure_prediction(pd.concat(checkpoint.steps, ignore_index=True), limits),
-            "conditions": adjust_pairs(
-                {
-                    c.name: condition_results(frame[frame["condition"] == c.name], protocol.arms, c)
-                    for c in protocol.conditions
-                }
-            ),
+        }
+        conditions = {
+            c.name: condition_results(frame[frame["condition"] == c.name], protocol.arms, c)
+            for c in protocol.conditions
+        }
+        axes, primary = axes_results(frame, list(protocol.conditions), conditions)
+        levels = {c.name for c in protocol.conditions if c.axis is not None}
+        checkpoint.results |= {
+            "conditions": adjust_pairs(conditions, primary, levels),
+            "axes": axes,
+            "primary": primary,
         }

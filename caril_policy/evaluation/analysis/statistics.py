@@ -5,13 +5,15 @@
   that resamples training runs, then scenarios within each drawn run, so the interval carries both
   the spread between training seeds and between scenarios. scipy's ``bootstrap`` resamples one level
   only, hence the few lines here; the resampling generator is seeded, so intervals are reproducible.
-* Paired departures of two arms on the same (run, scenario) pairs: exact McNemar test, i.e. a
-  two-sided binomial test of the discordant pairs (``scipy.stats.binomtest``). Pairs within one
-  training run share a model, so the test treats them as independent; the per-run table shows the
-  spread between runs, and the paired difference in departure rate gets the two-level bootstrap
-  interval, which does not.
-* Multiplicity: the primary comparisons (named in :data:`PRIMARY_PAIRS` before any run) are one
-  family with Holm's correction, every other pair a second family with Benjamini-Hochberg's
+* Paired departures of two arms on the same (run, scenario) pairs: the pooled exact McNemar test (a
+  two-sided binomial test of the discordant pairs, ``scipy.stats.binomtest``) is descriptive only: it
+  treats the pairs as independent, although pairs within one training run share a model. The test behind
+  the word *significant* is run-aware (:func:`run_aware_p`): runs are the units (clusters), so it widens
+  when the training runs disagree. The paired difference in departure rate gets the two-level bootstrap
+  interval.
+* Multiplicity: the primary comparisons (:data:`PRIMARY_PAIRS`, named before any run) on each shift axis'
+  summary and on each condition that is no axis level are one family with Holm's correction; every other
+  pair (the primary pairs at single levels included) a second family with Benjamini-Hochberg's
   (``statsmodels.stats.multitest.multipletests``).
 """
 
@@ -97,6 +99,30 @@ def paired_departures(a: pd.Series, b: pd.Series) -> dict:
     }
 
 
+def run_aware_p(differences, n_units: int) -> float | None:
+    """Two-sided p of a Student t-test over training runs of the per-run paired difference in departure rate
+    (a cluster-level analysis: the runs are the units of replication, so runs that disagree give a large p
+    however many scenarios agree). ``None`` with fewer than two runs. When every run shows exactly the same
+    difference, the spread is taken as ``1 / n_units`` (one scenario's worth of one run), so the exact
+    agreement of a few runs is a finite result, not p = 0."""
+    values = np.asarray([v for v in differences if v is not None and np.isfinite(v)], dtype=float)
+    if len(values) < 2:
+        return None
+    if np.ptp(values) == 0:
+        if values[0] == 0:
+            return 1.0
+        t = abs(values[0]) / (1.0 / max(n_units, 1) / math.sqrt(len(values)))
+        return float(2 * stats.t.sf(t, len(values) - 1))
+    return float(stats.ttest_1samp(values, 0.0).pvalue)
+
+
+def tested_p(pair: dict) -> float:
+    """The p-value behind a pair's verdict: the run-aware one, or McNemar's where one run only (or results
+    written before the run-aware test)."""
+    p = pair.get("run_p")
+    return pair["mcnemar_p"] if p is None else p
+
+
 def t_interval(values: list[float], confidence: float = CONFIDENCE) -> list[float] | None:
     """Student-t interval of the mean of a few values (training runs); ``None`` for fewer than two."""
     values = np.asarray([v for v in values if v is not None], dtype=float)
@@ -108,25 +134,50 @@ def t_interval(values: list[float], confidence: float = CONFIDENCE) -> list[floa
     return [float(low), float(high)]
 
 
-def family(a: str, b: str) -> str:
-    """``primary`` for a pair named in :data:`PRIMARY_PAIRS` (either order), else ``secondary``."""
-    return "primary" if (a, b) in PRIMARY_PAIRS or (b, a) in PRIMARY_PAIRS else "secondary"
+def is_primary(a: str, b: str) -> bool:
+    """Whether the pair is named in :data:`PRIMARY_PAIRS` (either order)."""
+    return (a, b) in PRIMARY_PAIRS or (b, a) in PRIMARY_PAIRS
 
 
-def adjust_pairs(conditions: dict) -> dict:
-    """Add ``family`` and ``p_adjusted`` to every ``a__vs__b`` pair of every condition: Holm over the
-    primary family, Benjamini-Hochberg over the secondary one (each over all conditions together). A pair
-    without discordant outcomes is no test (p = 1 whatever the data): it stays out of its family."""
-    members = {name: [] for name in FAMILIES}
-    for condition in conditions.values():
+def _adjust(members: list[dict], family_name: str) -> None:
+    for member in members:
+        member["family"] = family_name
+    tested = [m for m in members if m["tested"]]
+    if tested:
+        adjusted = multipletests([m["p_value"] for m in tested], method=FAMILIES[family_name])[1]
+        for member, p in zip(tested, adjusted, strict=True):
+            member["p_adjusted"] = float(p)
+
+
+def adjust_pairs(conditions: dict, primary: dict, axis_levels: set[str]) -> dict:
+    """Add ``family`` and ``p_adjusted`` to every ``a__vs__b`` pair of every condition and to every entry of
+    ``primary`` (``a__vs__b -> axis -> test``, from the axes' summaries), and add the primary pairs of each
+    condition that is no axis level (``axis_levels``: the names of those that are) to ``primary``: Holm over
+    the primary family, Benjamini-Hochberg over the secondary one. A pair without discordant outcomes is no
+    test (p = 1 whatever the data): it stays out of its family, with p_adjusted 1."""
+    families: dict[str, list[dict]] = {name: [] for name in FAMILIES}
+    for name, condition in conditions.items():
         for key, pair in condition["paired"].items():
-            if "__vs__" in key:
-                pair["family"], pair["p_adjusted"] = family(*key.split("__vs__")), 1.0
-                if pair["rescued"] + pair["lost"]:
-                    members[pair["family"]].append(pair)
-    for name, group in members.items():
-        if group:
-            adjusted = multipletests([pair["mcnemar_p"] for pair in group], method=FAMILIES[name])[1]
-            for pair, p in zip(group, adjusted, strict=True):
-                pair["p_adjusted"] = float(p)
+            if "__vs__" not in key:
+                continue
+            tested = bool(pair["rescued"] + pair["lost"])
+            pair.update(p_value=tested_p(pair), p_adjusted=1.0, tested=tested)
+            if is_primary(*key.split("__vs__")) and name not in axis_levels:
+                primary.setdefault(key, {})[name] = pair
+                continue
+            families["secondary"].append(pair)
+    families["primary"] = [test for tests in primary.values() for test in tests.values()]
+    for name, members in families.items():
+        _adjust(members, name)
+    for tests in primary.values():
+        for name, test in tests.items():
+            if name in conditions:  # the condition's pair itself, seen as a primary test
+                tests[name] = primary_view(test)
     return conditions
+
+
+def primary_view(pair: dict) -> dict:
+    """A condition's pair in the shape of an axis' primary test."""
+    difference = pair["departure_difference"]
+    keys = ("p_value", "p_adjusted", "family", "tested", "n_training_runs")
+    return {"difference": difference["mean"], "ci95": difference["ci95"]} | {k: pair.get(k) for k in keys}

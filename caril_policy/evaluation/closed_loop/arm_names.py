@@ -14,8 +14,10 @@ ARM_NAMES = (
     "classification_only",
     "mc_dropout",
     "ensemble",
+    "expert",
     "regression_only",
 )
+EXPERT = "expert"  # the world's own controller: the ceiling, driven once for all runs
 DEFAULT_ARMS = ("caril", "caril_expected", "regression")
 # Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
 ALIASES = {"with_correction": "caril", "without_correction": "regression"}
@@ -36,3 +38,8 @@ def is_handover(arm: str) -> bool:
 def driving_arms(arms) -> list[str]:
     """The arms that drive on their own (hand-over arms share the drive with the expert: own tables)."""
     return [arm for arm in arms if not is_handover(arm)]
+
+
+def policy_arms(arms) -> list[str]:
+    """The driving arms that are policies (the expert is the ceiling they are measured against)."""
+    return [arm for arm in driving_arms(arms) if arm != EXPERT]

@@ -27,6 +27,7 @@ from caril_policy.correction import correct_steering
 from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-exported)
     ALIASES,
     DEFAULT_ARMS,
+    EXPERT,
     HANDOVER,
     HANDOVER_SCORES,
     MC_PASSES,
@@ -42,6 +43,7 @@ from caril_policy.uncertainty import ensemble_spread, mc_dropout, single_pass_sc
 # the scores are those of caril_policy.uncertainty.SCORES (model units).
 DIAGNOSTICS = (
     "regression",
+    "class_expectation",
     "confidence",
     "entropy",
     "disagreement",
@@ -151,7 +153,7 @@ class CarilArm:
             raw = to_action_units(step.probs @ bin_centers(policy.bin_edges), scale).unsqueeze(1)
         action = self.loaded.postprocessor(raw).numpy()
         scores = single_pass_scores(step.regression, step.correction, policy.bin_edges)
-        diagnostics = _diagnostics(step.regression, step.correction, raw[:, 0], scale)
+        diagnostics = _diagnostics(step.regression, step.probs, step.correction, raw[:, 0], policy)
         diagnostics["disagreement"] = scores["disagreement"]
         if self.monitor_mc:
             generators = [self.mc_generators[r] for r in rows] + pad
@@ -213,13 +215,16 @@ def _from_mean(loaded: LoadedPolicy, mean: torch.Tensor, probs: torch.Tensor, ex
     raw = to_action_units(mean.clamp(-1.0, 1.0), scale).unsqueeze(1)  # bounded as select_action bounds it
     action = loaded.postprocessor(raw).numpy()
     scores = single_pass_scores(mean, correction, policy.bin_edges)
-    diagnostics = _diagnostics(mean, correction, raw[:, 0], scale) | {"disagreement": scores["disagreement"]} | extra
+    diagnostics = _diagnostics(mean, probs, correction, raw[:, 0], policy)
+    diagnostics |= {"disagreement": scores["disagreement"]} | extra
     return action, _numpy(diagnostics) | {"policy_action": action[:, 0]}
 
 
-def _diagnostics(regression, correction, steered, scale: float) -> dict:
+def _diagnostics(regression, probs, correction, steered, policy: CarilPolicy) -> dict:
+    scale = policy.config.steering_scale
     return {
         "regression": to_action_units(regression, scale),
+        "class_expectation": to_action_units(probs @ bin_centers(policy.bin_edges), scale),
         "confidence": correction.confidence,
         "entropy": correction.entropy,
         "case": correction.case,
@@ -235,6 +240,21 @@ def _numpy(values: dict) -> dict[str, np.ndarray]:
     arrays = {key: value.detach().cpu().numpy() for key, value in values.items()}
     arrays.setdefault("expert_driving", np.zeros(batch))
     return {key: arrays.get(key, np.full(batch, np.nan)) for key in DIAGNOSTICS if key != "policy_action"}
+
+
+class ExpertArm:
+    """The world's own controller (the expert that recorded the demonstrations, without its recording
+    noise): the ceiling of every condition, and the proof that a level can be driven at all."""
+
+    def begin(self, stream_seeds: list[int]) -> None:
+        pass
+
+    def act(self, observation: dict, rows: list[int], expert: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        action = np.asarray(expert, dtype=np.float32)[:, None]
+        nothing = np.full(len(action), np.nan)
+        return action, {key: nothing for key in DIAGNOSTICS} | {"expert_driving": np.ones(len(action))} | {
+            "policy_action": action[:, 0]
+        }
 
 
 @dataclass(frozen=True)
@@ -292,6 +312,12 @@ ARMS: dict[str, ArmSpec] = {
             lambda c: EnsembleArm(c.runs),
             shared=True,
             needs="ensemble",
+        ),
+        ArmSpec(
+            EXPERT,
+            "the world's own controller at the visited states, without noise: the ceiling of a condition",
+            lambda c: ExpertArm(),
+            shared=True,
         ),
         ArmSpec(
             "regression_only",

@@ -16,6 +16,7 @@ from caril_policy.evaluation.analysis.statistics import (
     exact_mcnemar,
     hierarchical_bootstrap,
     paired_departures,
+    run_aware_p,
     wilson_interval,
 )
 from caril_policy.evaluation.closed_loop.arms import HANDOVER, SHARED_RUN, ArmContext, aliased, arm_spec
@@ -202,10 +203,33 @@ def arm_statistics(trials: pd.DataFrame) -> dict:
     return result
 
 
+def run_differences(trials: pd.DataFrame, a: str, b: str) -> dict[str, float]:
+    """``run -> departure rate of a - departure rate of b`` on the same scenarios; against an arm shared by
+    all runs (driven once), each run of the other arm against the shared arm's rate."""
+    rates = {arm: trials[trials["arm"] == arm].groupby("run")["departure"].mean() for arm in (a, b)}
+    left, right = rates[a], rates[b]
+    if list(left.index) == [SHARED_RUN] and list(right.index) != [SHARED_RUN]:
+        return {run: float(left.iloc[0] - rate) for run, rate in right.items()}
+    if list(right.index) == [SHARED_RUN]:
+        return {run: float(rate - right.iloc[0]) for run, rate in left.items()}
+    return {run: float(left[run] - right[run]) for run in left.index if run in right.index}
+
+
+def run_aware(trials: pd.DataFrame, a: str, b: str) -> dict:
+    """The per-run differences of a - b in departure rate and the run-aware p over them."""
+    differences = run_differences(trials, a, b)
+    n_units = int(trials["scenario"].nunique())
+    return {
+        "run_differences": differences,
+        "n_training_runs": len(differences),
+        "run_p": run_aware_p(list(differences.values()), n_units),
+    }
+
+
 def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
     """Arm ``a`` against arm ``b`` on the same (run, scenario) pairs: rescued / lost departures with
-    McNemar's p, and the paired differences (a - b) in departure rate and Fréchet with their two-level
-    bootstrap intervals (runs, then scenarios).
+    McNemar's p (pooled, descriptive), the run-aware p (:func:`run_aware`), and the paired differences
+    (a - b) in departure rate and Fréchet with their two-level bootstrap intervals (runs, then scenarios).
 
     When one arm is shared by all runs (driven once, e.g. the ensemble), the pairs are the scenarios:
     each arm's departures and Fréchet are averaged over its runs per scenario, ``rescued`` / ``lost``
@@ -227,13 +251,13 @@ def paired_arms(trials: pd.DataFrame, a: str, b: str) -> dict:
             "ties": len(left) - rescued - lost,
             "mcnemar_p": exact_mcnemar(rescued, lost),
         }
-        return outcome | _differences(difference)
+        return outcome | _differences(difference) | run_aware(trials, a, b)
     index = ["run", "scenario"]
     left, right = left.set_index(index).sort_index(), right.set_index(index).sort_index()
     outcome = {"unit": "run x scenario"} | paired_departures(left["departure"], right["departure"].reindex(left.index))
     columns = ["departure", "frechet"]
     difference = (left[columns].astype(float) - right[columns].astype(float).reindex(left.index)).reset_index()
-    return outcome | _differences(difference)
+    return outcome | _differences(difference) | run_aware(trials, a, b)
 
 
 def _differences(difference: pd.DataFrame) -> dict:

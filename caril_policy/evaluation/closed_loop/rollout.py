@@ -21,7 +21,21 @@ from caril_policy.sim import CarilDrivingEnv, Scenario, World
 # state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress,
 # final_lateral_offset).
 CHUNK = 32  # observations per policy call (see _act_in_chunks)
-STEP_COLUMNS = ("step", "x", "y", "heading", "lateral_offset", "progress", *DIAGNOSTICS, "applied_action")
+# expert_steering: the expert's action at the visited state (action units, as the training labels), and each
+# head's (and the action's) error against it, so per-step analysis needs no rerun.
+ERRORS = {"regression_error": "regression", "class_error": "class_expectation", "action_error": "policy_action"}
+EXPERT_COLUMNS = ("expert_steering", *ERRORS)
+STEP_COLUMNS = (
+    "step",
+    "x",
+    "y",
+    "heading",
+    "lateral_offset",
+    "progress",
+    *DIAGNOSTICS,
+    *EXPERT_COLUMNS,
+    "applied_action",
+)
 
 
 @dataclass
@@ -53,6 +67,12 @@ class Trial:
     def lateral_offset(self) -> np.ndarray:
         """(T + 1,) lateral offsets from the spawn to the final state."""
         return np.append(self.steps["lateral_offset"].to_numpy(), self.final_lateral_offset)
+
+
+def _error(diagnostics: dict, key: str, row: int, expert: float) -> float:
+    """A diagnostic's error against the expert's action; NaN for an arm without that diagnostic."""
+    values = diagnostics.get(key)
+    return np.nan if values is None else float(values[row]) - expert
 
 
 def _act_in_chunks(arm: Arm, images: list[np.ndarray], expert: list[float], camera: str, rows: list[int]):
@@ -110,6 +130,8 @@ def run_trials(
                 "lateral_offset": info["lateral_offset"],
                 "progress": info["progress"],
                 **{key: values[row] for key, values in diagnostics.items()},
+                "expert_steering": expert[row],
+                **{error: _error(diagnostics, key, row, expert[row]) for error, key in ERRORS.items()},
             }
             observations[i], _, terminated, truncated, infos[i] = envs[i].step(action[row])
             record["applied_action"] = infos[i]["applied_action"]

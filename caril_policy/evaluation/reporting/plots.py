@@ -200,6 +200,25 @@ def plot_departure_curves(
     return _save(fig, path)
 
 
+def plot_axis(name: str, axis: dict, arms: list[str], path: Path) -> Path:
+    """Departure rate against the severity level of one shift axis, a line per driving arm (the expert
+    dashed); levels the expert departs on are marked on the axis."""
+    levels = axis["levels"]
+    curves = {
+        arm: (
+            [int(k) for k, level in levels.items() if arm in level["arms"]],
+            [level["arms"][arm] for level in levels.values() if arm in level["arms"]],
+        )
+        for arm in arms
+        if any(arm in level["arms"] for level in levels.values())
+    }
+    flagged = [k for k, level in levels.items() if level["drivable"] is False]
+    xlabel = f"{name} level (0: training distribution)" + (
+        f"; expert departs at {', '.join(flagged)}" if flagged else ""
+    )
+    return plot_departure_curves(curves, xlabel, f"{name}: {axis['factor']}", path, dashed=("expert",))
+
+
 def plot_handover(curves: dict, condition: str, path: Path) -> Path:
     """Departure rate against the share of the distance the expert drove, one curve per hand-over score
     over its target rates; the random hand-over dashed."""

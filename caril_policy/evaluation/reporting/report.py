@@ -9,31 +9,12 @@ from pathlib import Path
 import numpy as np
 
 from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
-from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover
+from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover, policy_arms
+from caril_policy.evaluation.reporting.axes_section import axes_section
+from caril_policy.evaluation.reporting.cells import interval, number, points, rate_cell
 
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
 ALPHA = 0.05
-
-
-def _number(value) -> str:
-    if value is None:
-        return "–"
-    return f"{value:.0f}" if abs(value) >= 100 else f"{value:.2f}" if abs(value) >= 1 else f"{value:.3f}"
-
-
-def _interval(stat: dict | None, percent: bool = False) -> str:
-    """``mean [low, high]`` of a ``{"mean", "ci95"}`` entry."""
-    if not stat or stat.get("mean") is None:
-        return "–"
-    show = (lambda v: f"{100 * v:.0f}%") if percent else _number
-    ci = stat.get("ci95")
-    return show(stat["mean"]) + (f" [{show(ci[0])}, {show(ci[1])}]" if ci else "")
-
-
-def rate_cell(arm: dict) -> str:
-    low, high = arm["ci95"]
-    share = f"{100 * arm['departure_rate']:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
-    return f"{arm['departures']}/{arm['n_trials']} ({share})"
 
 
 def departures_table(conditions: dict, arms: list[str]) -> list[str]:
@@ -54,19 +35,10 @@ def _pairs(conditions: dict, first: str | None = None):
                 yield name, *key.split("__vs__"), pair
 
 
-def _points(stat: dict | None) -> str:
-    """A rate difference ``{"mean", "ci95"}`` in percentage points."""
-    if not stat or stat.get("mean") is None:
-        return "–"
-    ci = stat.get("ci95")
-    return f"{100 * stat['mean']:+.0f} pp" + (f" [{100 * ci[0]:+.0f}, {100 * ci[1]:+.0f}]" if ci else "")
-
-
 def significant(pair: dict) -> bool:
-    """The report's rule: the adjusted p (or McNemar's, in results without one) is below ALPHA and the
-    run-aware bootstrap interval of the departure difference excludes 0."""
-    ci = (pair.get("departure_difference") or {}).get("ci95")
-    return pair.get("p_adjusted", pair["mcnemar_p"]) < ALPHA and (ci is None or ci[0] > 0 or ci[1] < 0)
+    """The report's rule: the run-aware p adjusted within its family (McNemar's, in results without one) is
+    below ALPHA."""
+    return pair.get("p_adjusted", pair.get("mcnemar_p")) < ALPHA
 
 
 def _no_discordant(pair: dict) -> bool:
@@ -78,9 +50,9 @@ def paired_table(conditions: dict, first: str | None = None, handover: bool = Fa
     """One row per compared pair (of driving arms, or of hand-over arms with ``handover``) whose departures
     differ in some trial; the pairs of a condition that depart in the same trials are one line after it."""
     lines = [
-        "| condition | a vs b | family | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p | adjusted p |"
-        " departures a − b | Fréchet a − b [m] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| condition | a vs b | family | pairs | rescued (b off, a on) | lost (a off, b on) | McNemar p (pooled) |"
+        " run-aware p | adjusted p | departures a − b | Fréchet a − b [m] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     clean: dict[str, int] = {}
     for name, a, b, pair in _pairs(conditions, first):
@@ -89,11 +61,12 @@ def paired_table(conditions: dict, first: str | None = None, handover: bool = Fa
         if _no_discordant(pair):
             clean[name] = clean.get(name, 0) + 1
             continue
-        adjusted = pair.get("p_adjusted")
+        adjusted, run_p = pair.get("p_adjusted"), pair.get("run_p")
         lines.append(
             f"| {name} | {a} vs {b} | {pair.get('family', '–')} | {pair['n_pairs']} | {pair['rescued']} | "
-            f"{pair['lost']} | {pair['mcnemar_p']:.3g} | {'–' if adjusted is None else f'{adjusted:.3g}'} | "
-            f"{_points(pair.get('departure_difference'))} | {_interval(pair['frechet_difference'])} |"
+            f"{pair['lost']} | {pair['mcnemar_p']:.3g} | {'–' if run_p is None else f'{run_p:.3g}'} | "
+            f"{'–' if adjusted is None else f'{adjusted:.3g}'} | "
+            f"{points(pair.get('departure_difference'))} | {interval(pair['frechet_difference'])} |"
         )
     if len(lines) == 2:
         lines = []
@@ -102,34 +75,51 @@ def paired_table(conditions: dict, first: str | None = None, handover: bool = Fa
     return lines
 
 
-def _pair_numbers(conditions: dict, name: str, a: str, b: str, pair: dict) -> str:
-    rate = lambda arm: f"{100 * conditions[name]['arms'][arm]['departure_rate']:.0f}%"  # noqa: E731
-    adjusted = pair.get("p_adjusted", pair["mcnemar_p"])
+def _rates(results: dict, name: str, arm: str) -> float:
+    """An arm's departure rate in a condition, or its mean over an axis' summary levels."""
+    if name in results.get("axes", {}):
+        return results["axes"][name]["summary"][arm]["mean_departure_rate"]
+    return results["conditions"][name]["arms"][arm]["departure_rate"]
+
+
+def _test_numbers(results: dict, name: str, a: str, b: str, test: dict) -> str:
+    where = f"{name} (mean over its levels)" if name in results.get("axes", {}) else name
+    difference = points({"mean": test["difference"], "ci95": test["ci95"]})
     return (
-        f"{name} ({rate(a)} vs {rate(b)}, rescued {pair['rescued']}, lost {pair['lost']}, "
-        f"difference {_points(pair.get('departure_difference'))}, adjusted p = {adjusted:.2g})"
+        f"{where} ({100 * _rates(results, name, a):.0f}% vs {100 * _rates(results, name, b):.0f}%, difference "
+        f"{difference}, adjusted p = {test['p_adjusted']:.2g})"
     )
 
 
-def primary_findings(conditions: dict) -> list[str]:
-    """One line per primary pair (statistics.PRIMARY_PAIRS) that ran: where its difference is significant,
-    where it is not, and where neither arm departs."""
+def _per_run(results: dict, name: str, key: str, test: dict) -> str:
+    differences = test.get("run_differences")
+    if differences is None:  # a condition's pair: its per-run differences are in the pair
+        differences = results["conditions"][name]["paired"][key].get("run_differences", {})
+    return ", ".join(f"{100 * d:+.0f}" for d in differences.values())
+
+
+def primary_findings(results: dict) -> list[str]:
+    """One line per primary pair (statistics.PRIMARY_PAIRS) that ran: on each axis' summary and each condition
+    outside an axis, where its difference is significant, where not (with the per-run differences), and
+    where neither arm departs."""
     lines = []
     for a, b in PRIMARY_PAIRS:
-        present = [(n, c["paired"][f"{a}__vs__{b}"]) for n, c in conditions.items() if f"{a}__vs__{b}" in c["paired"]]
-        if not present:
+        key = f"{a}__vs__{b}"
+        tests = results.get("primary", {}).get(key)
+        if not tests:
             continue
         parts = {"significant": [], "not significant": [], "no paired trial differs": []}
-        for name, pair in present:
-            if _no_discordant(pair):
+        for name, test in tests.items():
+            if not test["tested"]:
                 parts["no paired trial differs"].append(name)
-            elif significant(pair):
-                less = a if pair["rescued"] > pair["lost"] else b
-                parts["significant"].append(f"{_pair_numbers(conditions, name, a, b, pair)}: {less} departs less")
+            elif significant(test):
+                less = a if test["difference"] < 0 else b
+                parts["significant"].append(f"{_test_numbers(results, name, a, b, test)}: {less} departs less")
             else:
-                runs_disagree = pair.get("p_adjusted", pair["mcnemar_p"]) < ALPHA  # but the run-aware interval has 0
-                why = ": the run-aware interval reaches 0 (the training runs disagree)" if runs_disagree else ""
-                parts["not significant"].append(_pair_numbers(conditions, name, a, b, pair) + why)
+                per_run = _per_run(results, name, key, test)
+                parts["not significant"].append(
+                    _test_numbers(results, name, a, b, test) + (f", per run {per_run} pp" if per_run else "")
+                )
         said = ". ".join(
             f"{verdict.capitalize()} in " + (", " if verdict.startswith("no ") else "; in ").join(items)
             for verdict, items in parts.items()
@@ -140,11 +130,11 @@ def primary_findings(conditions: dict) -> list[str]:
 
 
 def extremes_line(conditions: dict, arms: list[str]) -> str:
-    """The best and worst driving arm per condition with departures; the conditions where none departs."""
+    """The best and worst policy arm per condition with departures; the conditions where none departs."""
     parts, quiet = [], []
     for name, condition in conditions.items():
         rates = {
-            arm: condition["arms"][arm]["departure_rate"] for arm in driving_arms(arms) if arm in condition["arms"]
+            arm: condition["arms"][arm]["departure_rate"] for arm in policy_arms(arms) if arm in condition["arms"]
         }
         if not any(rates.values()):
             quiet.append(name)
@@ -184,14 +174,14 @@ def summary(results: dict) -> list[str]:
     setup = results["setup"]
     confidence = confidence_line(results["uncertainty"])
     return [
-        *primary_findings(conditions),
+        *primary_findings(results),
         extremes_line(conditions, arms),
         *([confidence] if confidence else []),
         f"- {setup['n_training_runs']} training run(s) x {setup['scenarios_per_condition']} scenarios per condition, "
-        "paired by (run, scenario). *Significant* means: the adjusted p is below "
-        f"{ALPHA} (primary pairs: {CORRECTIONS[FAMILIES['primary']]}, all others: "
-        f"{CORRECTIONS[FAMILIES['secondary']]}) and the run-aware "
-        "(runs, then scenarios) bootstrap interval of the departure difference excludes 0.",
+        f"paired by (run, scenario). *Significant* means: the run-aware p (a t-test over training runs of the "
+        f"per-run paired difference in departure rate: runs are the units) adjusted within its family is below "
+        f"{ALPHA} (primary: the pairs above on each axis' mean and each condition outside an axis, "
+        f"{CORRECTIONS[FAMILIES['primary']]}; all others: {CORRECTIONS[FAMILIES['secondary']]}).",
     ]
 
 
@@ -205,8 +195,8 @@ def shape_table(conditions: dict, arms: list[str]) -> list[str]:
         for arm in (arm for arm in arms if arm in condition["arms"]):
             s = condition["arms"][arm]
             lines.append(
-                f"| {name} | {arm} | {_interval(s['completion'])} | {_interval(s['mean_abs_lateral'])} | "
-                f"{_interval(s['frechet'])} | {_interval(s['frechet_completed'])} | {_interval(s['dtw'])} |"
+                f"| {name} | {arm} | {interval(s['completion'])} | {interval(s['mean_abs_lateral'])} | "
+                f"{interval(s['frechet'])} | {interval(s['frechet_completed'])} | {interval(s['dtw'])} |"
             )
     return lines
 
@@ -225,8 +215,8 @@ def runs_table(conditions: dict, arms: list[str]) -> list[str]:
 
 def spread_line(spread: dict) -> str:
     return (
-        f"Over the training runs: accuracy {_interval(spread['accuracy'])}, macro F1 {_interval(spread['macro_f1'])}, "
-        f"regression MAE {_interval(spread['regression_mae_model_units'])} (model units); "
+        f"Over the training runs: accuracy {interval(spread['accuracy'])}, macro F1 {interval(spread['macro_f1'])}, "
+        f"regression MAE {interval(spread['regression_mae_model_units'])} (model units); "
         "mean with a 95% Student-t interval over runs."
     )
 
@@ -260,7 +250,7 @@ def paper_tables(condition: dict, arms: list[str]) -> list[str]:
     for route, by_arm in rows:
         for arm in (arm for arm in arms if arm in by_arm):
             s = by_arm[arm]
-            cells = [f"{_number(s[f'{k}_mean'])} ({_number(s[f'{k}_std'])})" for k in SHAPE_LABELS]
+            cells = [f"{number(s[f'{k}_mean'])} ({number(s[f'{k}_std'])})" for k in SHAPE_LABELS]
             lines.append(f"| {route} | {arm} | " + " | ".join(cells) + f" | {s['departures']}/{s['n_runs']} |")
     return lines
 
@@ -306,12 +296,12 @@ def calibration_table(calibration: dict) -> list[str]:
     ]
     for split, c in calibration.items():
         cells = [c[k] for k in ("temperature", "ece", "ece_temperature", "nll", "nll_temperature", "brier")]
-        lines.append(f"| {split} | " + " | ".join(_number(v) for v in [*cells, c["brier_temperature"]]) + " |")
+        lines.append(f"| {split} | " + " | ".join(number(v) for v in [*cells, c["brier_temperature"]]) + " |")
     return lines
 
 
 def _score_interval(entry: dict, key: str) -> str:
-    return _interval({"mean": entry[key], "ci95": entry.get(f"{key}_ci95")})
+    return interval({"mean": entry[key], "ci95": entry.get(f"{key}_ci95")})
 
 
 def uncertainty_table(uncertainty: dict) -> list[str]:
@@ -371,8 +361,8 @@ def failure_table(prediction: dict) -> list[str]:
         for arm, scores in by_arm.items():
             for score, e in scores.items():
                 lines.append(
-                    f"| {condition} | {arm} | {score} | {_number(e['auroc_k10'])} | {_number(e['auroc_k20'])} | "
-                    f"{e['flagged']}/{e['departures']} | {_number(e['median_lead_s'])} |"
+                    f"| {condition} | {arm} | {score} | {number(e['auroc_k10'])} | {number(e['auroc_k20'])} | "
+                    f"{e['flagged']}/{e['departures']} | {number(e['median_lead_s'])} |"
                 )
     return lines
 
@@ -385,8 +375,8 @@ def handover_table(curves: dict) -> list[str]:
     for score, by_rate in curves.items():
         for rate, e in by_rate.items():
             lines.append(
-                f"| {score} | {rate} | {_interval(e['interventions_per_km'])} | {_interval(e['expert_share'], True)} | "
-                f"{_interval(e['time_between_interventions'])} | {rate_cell(e)} |"
+                f"| {score} | {rate} | {interval(e['interventions_per_km'])} | {interval(e['expert_share'], True)} | "
+                f"{interval(e['time_between_interventions'])} | {rate_cell(e)} |"
             )
     return lines
 
@@ -420,7 +410,7 @@ def handover_findings(condition: str, curves: dict, paired: dict) -> list[str]:
         adjusted = pair.get("p_adjusted", pair["mcnemar_p"])
         lines.append(
             f"- {a} vs {b}: rescued {pair['rescued']}, lost {pair['lost']} (McNemar p = {pair['mcnemar_p']:.3g}, "
-            f"adjusted {adjusted:.3g}: {verdict})."
+            f"run-aware adjusted {adjusted:.3g}: {verdict})."
         )
     return lines
 
@@ -471,13 +461,15 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "",
         f"![departures]({rel['departures']})",
         "",
+        *axes_section(results, rel, driving),
         "## Paired comparisons",
         "",
         "Every compared pair of arms that drive alone (hand-over arms: their own section), on the same (run, "
-        "scenario) pairs: exact McNemar p on the discordant departures, the p adjusted within its family (primary: "
-        f"{', '.join(' vs '.join(pair) for pair in PRIMARY_PAIRS)}, {CORRECTIONS[FAMILIES['primary']]}; secondary: "
-        f"every other pair, {CORRECTIONS[FAMILIES['secondary']]}), and the paired differences with two-level "
-        "bootstrap intervals (runs, then scenarios).",
+        "scenario) pairs: exact McNemar p on the discordant departures pooled over runs (descriptive), the "
+        "run-aware p (t-test over training runs of the per-run difference) and that p adjusted within its family "
+        f"(primary: {', '.join(' vs '.join(pair) for pair in PRIMARY_PAIRS)} on conditions outside an axis, "
+        f"{CORRECTIONS[FAMILIES['primary']]}; secondary: every other pair, {CORRECTIONS[FAMILIES['secondary']]}), "
+        "and the paired differences with two-level bootstrap intervals (runs, then scenarios).",
         "",
         *paired_table(conditions),
         "",
@@ -493,11 +485,11 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "every arm and run drives the same scenarios with the same spawn and disturbance.",
         "",
         "Statistics: departure rates with 95% Wilson intervals; means with 95% bootstrap intervals that resample "
-        "training runs, then scenarios; arms compared on the same (run, scenario) pairs with an exact McNemar test "
-        "on the discordant departures, adjusted for multiplicity within its family, and bootstrap intervals of the "
-        "paired differences. McNemar treats the pairs within a run as independent although they share a model; "
-        "the bootstrap interval of the departure difference does not, and the per-run table shows the spread "
-        "between runs.",
+        "training runs, then scenarios; arms compared on the same (run, scenario) pairs by a t-test over training "
+        "runs of the per-run difference in departure rate (runs are the units: runs that disagree make it wide), "
+        "adjusted for multiplicity within its family, with bootstrap intervals of the paired differences. The "
+        "pooled exact McNemar p is shown for reference: it treats the pairs within a run as independent although "
+        "they share a model.",
         "",
         "## Per training run",
         "",

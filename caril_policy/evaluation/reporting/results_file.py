@@ -6,6 +6,7 @@ import json
 import pandas as pd
 
 from caril_policy.evaluation.closed_loop.arms import arm_spec
+from caril_policy.evaluation.closed_loop.conditions import driven_axes
 from caril_policy.evaluation.state import Evaluation
 from caril_policy.json_values import to_jsonable
 from caril_policy.sim.scenarios import DISTRIBUTIONS
@@ -40,6 +41,9 @@ def write_results(evaluation: Evaluation) -> None:
             "paper_suite": {"town": protocol.paper_town, "trials_per_route": protocol.paper_trials},
             "seed": protocol.seed,
             "conditions": {c.name: c.description for c in protocol.conditions},
+            "axes": {
+                axis: [c.name for c in levels.values()] for axis, levels in driven_axes(protocol.conditions).items()
+            },
             "headline_condition": headline,
             "handover_condition": handover_condition,
             "handover_hold_steps": plan.handover_hold,
@@ -53,6 +57,8 @@ def write_results(evaluation: Evaluation) -> None:
         **({k: final["conditions"][headline][k] for k in ("routes", "overall", "paired")} if headline else {}),
         "handover": final["conditions"][handover_condition]["handover"] if handover_condition else {},
         "conditions": final["conditions"],
+        "axes": final["axes"],
+        "primary": final["primary"],
         "checkpoints": checkpoints,
     }
     (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
