@@ -82,7 +82,11 @@ class CarilNet(nn.Module):
     def forward_all(self, images: Tensor, state: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
         """Regression (B,), logits (B, N) and the other action dimensions (B, action_dim - 1) (``None`` for a
         1-D action); ``state`` (B, S) is used when the network was built with ``use_state``."""
-        features = self.trunk(self.encoder(images))
+        return self.heads(self.encoder(images), state)
+
+    def heads(self, encoded: Tensor, state: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`forward_all` from the encoder's output (B, F)."""
+        features = self.trunk(encoded)
         if state is not None:
             features = torch.cat([features, state.reshape(features.shape[0], -1).to(features.dtype)], dim=1)
         others = None if self.action_head is None else self.action_head(features)
@@ -91,13 +95,14 @@ class CarilNet(nn.Module):
 
 @dataclass(frozen=True)
 class CarilStep:
-    """One ``select_action`` call: model-unit regression (B,), probabilities (B, N), the correction and
-    the returned action (B, action_dim) in action units."""
+    """One ``select_action`` call: model-unit regression (B,), probabilities (B, N), the correction, the
+    returned action (B, action_dim) in action units and the encoder's output (B, F) it came from."""
 
     regression: Tensor
     probs: Tensor
     correction: CorrectionResult
     action: Tensor
+    encoded: Tensor
 
 
 class CarilPolicy(PreTrainedPolicy):
@@ -205,7 +210,8 @@ class CarilPolicy(PreTrainedPolicy):
         if self.training:  # dropout off; eval() walks every module, so only call it when needed
             self.eval()
         images = check_image(batch[self.image_key], self.image_key, self.config.image_features[self.image_key].shape)
-        regression, logits, others = self.model.forward_all(images, self._state(batch))
+        encoded = self.model.encoder(images)
+        regression, logits, others = self.model.heads(encoded, self._state(batch))
         probs = (logits / (self.config.correction_temperature if temperature is None else temperature)).softmax(dim=1)
         result = correct_steering(
             regression,
@@ -224,7 +230,7 @@ class CarilPolicy(PreTrainedPolicy):
         if others is not None:
             i = self.steering_index
             action = torch.cat([others[:, :i], action, others[:, i:]], dim=1)
-        self.last_step = CarilStep(regression, probs, result, action)
+        self.last_step = CarilStep(regression, probs, result, action, encoded)
         return action
 
     def _correction_generator(self, device: torch.device) -> torch.Generator | None:

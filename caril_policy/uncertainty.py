@@ -60,16 +60,17 @@ def _dropout_mlp(layers: nn.Sequential, x: Tensor, mask) -> Tensor:
 
 @torch.no_grad()
 def mc_dropout(
-    net: nn.Module, images: Tensor, passes: int, generators: Sequence[torch.Generator]
+    net: nn.Module, images: Tensor, passes: int, generators: Sequence[torch.Generator], encoded: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """``passes`` dropout samples of a :class:`~caril_policy.modeling_caril.CarilNet` on ``images`` (B, ...):
     regressions (passes, B) and class probabilities (passes, B, N). Row b's masks come from
-    ``generators[b]``; the network's own modules stay in eval mode."""
+    ``generators[b]``; the network's own modules stay in eval mode. ``encoded``: the encoder's output on
+    ``images`` when the caller has it already (the dropout is after the encoder)."""
     if passes < 1:
         raise ValueError(f"passes must be at least 1, got {passes}")
     if len(generators) != len(images):
         raise ValueError(f"expected one generator per image ({len(images)}), got {len(generators)}")
-    features = net.encoder(images)
+    features = net.encoder(images) if encoded is None else encoded
     batch = len(images)
 
     def mask(width: int, p: float) -> Tensor:

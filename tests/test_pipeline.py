@@ -18,6 +18,7 @@ from caril_policy.data.prepare import cli as prepare
 from caril_policy.evaluation import cli as eval_cli
 from caril_policy.evaluation import pipeline as eval_pipeline
 from caril_policy.evaluation.closed_loop.arms import ARMS, ArmSpec
+from caril_policy.evaluation.closed_loop.conditions import AXES, Axis
 from caril_policy.evaluation.closed_loop.rollout import STEP_COLUMNS
 from caril_policy.evaluation.pipeline import STAGES
 from caril_policy.evaluation.reporting import readme as readme_cli
@@ -312,6 +313,23 @@ def test_a_new_arm_is_one_entry_in_the_arm_table(pipeline, tmp_path, monkeypatch
         assert condition["arms"]["steer_left"]["departure_rate"] == 1.0  # full left always leaves the lane
         assert "steer_left__vs__regression" in condition["paired"]
     assert "steer_left" in (output / "report.md").read_text()
+
+
+def test_a_new_axis_is_one_entry_in_the_axis_table(pipeline, tmp_path, monkeypatch):
+    monkeypatch.setitem(
+        AXES, "spawn", Axis("spawn", "spawn offset wider", (("up to 1 m", {"initial_offset": 1.0}, {}),))
+    )
+    output = tmp_path / "eval"
+    args = ["--arms", "regression,expert", "--conditions", "spawn", "--scenarios", "2", "--n-points", "50"]
+    assert eval_cli.main([*train_dirs(pipeline), "--output", str(output), *args]) == 0
+    results = json.loads((output / "results.json").read_text())
+    assert list(results["conditions"]) == ["nominal", "spawn:1"]
+    axis = results["axes"]["spawn"]
+    assert axis["factor"] == "spawn offset wider" and list(axis["levels"]) == ["0", "1"]
+    assert set(axis["summary"]) == {"regression", "expert"}
+    report = (output / "report.md").read_text()
+    assert "### spawn: spawn offset wider" in report and "figures/axis_spawn.png" in report
+    assert (output / "figures" / "axis_spawn.png").stat().st_size > 10_000
 
 
 def test_without_the_paper_condition_no_paper_tables_are_claimed(pipeline, tmp_path):

@@ -157,7 +157,7 @@ class CarilArm:
         diagnostics["disagreement"] = scores["disagreement"]
         if self.monitor_mc:
             generators = [self.mc_generators[r] for r in rows] + pad
-            passes, _ = mc_dropout(policy.model, batch[policy.image_key], self.mc_passes, generators)
+            passes, _ = mc_dropout(policy.model, batch[policy.image_key], self.mc_passes, generators, step.encoded)
             diagnostics["mc_std"] = passes.std(dim=0, correction=0)
         return action, _numpy(diagnostics) | {"policy_action": action[:, 0]}
 

@@ -20,7 +20,7 @@ from caril_policy.sim import CarilDrivingEnv, Scenario, World
 # Per-step columns of a trial log; the state columns describe the car when the action was chosen (the
 # state after the last step is in caril-eval's trials.csv: final_x, final_y, final_progress,
 # final_lateral_offset).
-CHUNK = 32  # observations per policy call (see _act_in_chunks)
+CHUNK = 8  # observations per policy call (see _act_in_chunks): small, so few padded rows are computed
 # expert_steering: the expert's action at the visited state (action units, as the training labels), and each
 # head's (and the action's) error against it, so per-step analysis needs no rerun.
 ERRORS = {"regression_error": "regression", "class_error": "class_expectation", "action_error": "policy_action"}
