@@ -9,7 +9,9 @@ DEMO_STEPS ?= 1500
 DEMO_RUNS ?= 3
 DEMO_SCENARIOS ?= 30
 DEMO_CHECKPOINTS ?= last
-DEMO_ARMS ?= caril,regression,classification_only,caril_expected,caril_calibrated,mc_dropout,ensemble
+DEMO_ARMS ?= caril,regression,classification_only,caril_expected,caril_calibrated,mc_dropout,ensemble,expert
+# Conditions: named ones and shift axes (every level of the axis, level 0 = nominal), docs/evaluation.md.
+DEMO_CONDITIONS ?= curvature,disturbed,held_out,dusk,paper
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
@@ -84,7 +86,8 @@ demo: $(STAMP)
 	&& $(BIN)/caril-eval $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run)) \
 		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
 		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) \
-		--scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) --n-points $(DEMO_POINTS) \
+		--conditions $(DEMO_CONDITIONS) --scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) \
+		--n-points $(DEMO_POINTS) \
 		--workers $(DEMO_WORKERS) --output $(DEMO_DIR)/eval --overwrite $(DEMO_EXECUTOR) \
 	&& t4=$$(date +%s) \
 	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
@@ -102,9 +105,12 @@ dagger: $(STAMP)
 		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
 		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite $(DEMO_EXECUTOR)
 
-# The bigger experiment (5 runs, 100 scenarios per condition, every arm, the regression_only configuration).
+# The bigger experiment (5 runs, every shift axis with 50 scenarios per level, every arm, the regression_only
+# configuration).
+EXPERIMENT_CONDITIONS ?= curvature,lane_width,disturbance,lighting,blur,noise,occlusion,held_out,paper
 experiment:
-	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=100 \
+	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=50 \
+		DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) \
 		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),regression_only \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.05,0.2"

@@ -32,6 +32,17 @@ def axis_table(axis: dict, arms: list[str]) -> list[str]:
     return lines
 
 
+def axes_summary_table(axes: dict, arms: list[str]) -> list[str]:
+    """A row per axis: each arm's mean departure rate over the axis' shifted levels, with its interval."""
+    if not axes:
+        return []
+    lines = ["| axis | levels in the mean | " + " | ".join(arms) + " |", "|---|---|" + "---|" * len(arms)]
+    for name, axis in axes.items():
+        cells = [_mean_cell(axis["summary"].get(arm)) for arm in arms]
+        lines.append(f"| {name} | {', '.join(axis['summary_levels']) or 'none'} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def axes_section(results: dict, rel: dict, arms: list[str]) -> list[str]:
     """Every axis that ran, or nothing."""
     axes = results.get("axes") or {}

@@ -201,22 +201,33 @@ def plot_departure_curves(
 
 
 def plot_axis(name: str, axis: dict, arms: list[str], path: Path) -> Path:
-    """Departure rate against the severity level of one shift axis, a line per driving arm (the expert
-    dashed); levels the expert departs on are marked on the axis."""
+    """Departure rate against the severity level of one shift axis, a line per driving arm with its 95%
+    Wilson band (the expert dashed: the ceiling); levels the expert departs on are named on the x axis."""
     levels = axis["levels"]
-    curves = {
-        arm: (
-            [int(k) for k, level in levels.items() if arm in level["arms"]],
-            [level["arms"][arm] for level in levels.values() if arm in level["arms"]],
-        )
-        for arm in arms
-        if any(arm in level["arms"] for level in levels.values())
-    }
+    colors = arm_colors(arms)
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
+    for arm in arms:
+        points = [(int(k), level["arms"][arm]) for k, level in levels.items() if arm in level["arms"]]
+        if not points:
+            continue
+        x = [k for k, _ in points]
+        y = np.array([e["departure_rate"] for _, e in points])
+        low, high = np.array([e["ci95"] for _, e in points]).T
+        style = "--" if arm == "expert" else "-"
+        ax.plot(x, y, style, marker="o", color=colors[arm], label=arm)
+        ax.fill_between(x, low, high, color=colors[arm], alpha=0.12, lw=0)
     flagged = [k for k, level in levels.items() if level["drivable"] is False]
-    xlabel = f"{name} level (0: training distribution)" + (
-        f"; expert departs at {', '.join(flagged)}" if flagged else ""
+    ax.set_xticks([int(k) for k in levels])
+    ax.set_xlabel(
+        f"{name} level (0: training distribution)" + (f"; expert departs at {', '.join(flagged)}" if flagged else "")
     )
-    return plot_departure_curves(curves, xlabel, f"{name}: {axis['factor']}", path, dashed=("expert",))
+    ax.set_ylabel("departure rate (95% Wilson band)")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(f"{name}: {axis['factor']}")
+    fig.tight_layout()
+    return _save(fig, path)
 
 
 def plot_handover(curves: dict, condition: str, path: Path) -> Path:

@@ -23,7 +23,8 @@ from caril_policy.dagger.comparison import FIGURE as DAGGER_FIGURE
 from caril_policy.dagger.comparison import findings as dagger_findings
 from caril_policy.dagger.comparison import table as dagger_table
 from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
-from caril_policy.evaluation.closed_loop.arm_names import driving_arms
+from caril_policy.evaluation.closed_loop.arm_names import EXPERT, driving_arms
+from caril_policy.evaluation.reporting.axes_section import axes_section, axes_summary_table
 from caril_policy.evaluation.reporting.report import (
     calibration_table,
     departures_table,
@@ -39,7 +40,7 @@ from caril_policy.evaluation.reporting.report import (
 RESULTS = Path("docs") / "results"
 HEADLINE = "headline"  # the README block
 HEADLINE_RUN = "demo"  # the run whose record the README's headline shows
-HEADLINE_FIGURES = ("departures.png",)
+HEADLINE_FIGURES = ("departures.png", "axis_*.png")  # patterns in the record
 
 
 def _marker(name: str, end: str) -> str:
@@ -98,9 +99,17 @@ def _setup_line(name: str, results: dict, timing: dict | None) -> str:
 
 
 def key_arms(results: dict) -> list[str]:
-    """The arms of the primary comparisons that ran, in their order."""
-    named = dict.fromkeys(arm for pair in PRIMARY_PAIRS for arm in pair)
+    """The arms of the primary comparisons that ran, in their order, and the expert (the ceiling)."""
+    named = dict.fromkeys([*(arm for pair in PRIMARY_PAIRS for arm in pair), EXPERT])
     return [arm for arm in named if arm in results["arms"]]
+
+
+def _axes_lines(results: dict, arms: list[str]) -> list[str]:
+    axes = results.get("axes")
+    if not axes:
+        return []
+    intro = "Mean departure rate over each shift axis' levels (95% interval over runs, then scenarios):"
+    return [intro, "", *axes_summary_table(axes, arms), ""]
 
 
 def headline(record: Path, readme_dir: Path) -> str:
@@ -116,6 +125,7 @@ def headline(record: Path, readme_dir: Path) -> str:
         "",
         *departures_table(conditions, arms),
         "",
+        *_axes_lines(results, arms),
         "Arms: "
         + "; ".join(f"**{arm}**: {results['arms'][arm]}" for arm in arms)
         + ". Conditions: "
@@ -124,7 +134,11 @@ def headline(record: Path, readme_dir: Path) -> str:
         "",
         *summary(results),
         "",
-        *(f"![{f.removesuffix('.png')}]({(record / f).relative_to(readme_dir).as_posix()})" for f in HEADLINE_FIGURES),
+        *(
+            f"![{f.stem}]({f.relative_to(readme_dir).as_posix()})"
+            for pattern in HEADLINE_FIGURES
+            for f in sorted(record.glob(pattern))
+        ),
         "",
         f"Every arm, pair, run and figure: [{page}]({page}).",
     ]
@@ -156,9 +170,11 @@ def results_page(record: Path) -> str:
         "",
         figure("departures.png"),
         "",
+        *axes_section(results, {p.stem: f"{record.name}/{p.name}" for p in record.glob("axis_*.png")}, driving),
         "## Paired comparisons",
         "",
-        "Same (run, scenario) pairs; exact McNemar p, adjusted within its family (primary: "
+        "Same (run, scenario) pairs; exact McNemar p pooled over runs (descriptive), the run-aware p (t-test over "
+        "training runs of the per-run difference) adjusted within its family (primary: "
         f"{CORRECTIONS[FAMILIES['primary']]}, secondary: {CORRECTIONS[FAMILIES['secondary']]}); differences a − b "
         "with two-level bootstrap intervals (runs, then scenarios).",
         "",

@@ -133,9 +133,7 @@ def extremes_line(conditions: dict, arms: list[str]) -> str:
     """The best and worst policy arm per condition with departures; the conditions where none departs."""
     parts, quiet = [], []
     for name, condition in conditions.items():
-        rates = {
-            arm: condition["arms"][arm]["departure_rate"] for arm in policy_arms(arms) if arm in condition["arms"]
-        }
+        rates = {arm: condition["arms"][arm]["departure_rate"] for arm in policy_arms(arms) if arm in condition["arms"]}
         if not any(rates.values()):
             quiet.append(name)
             continue
