@@ -3,8 +3,8 @@ and the route metrics' time per trial against the time the trial took to drive.
 
 For each (backbone, image size) it drives town_b's straight route: the env alone with a constant
 action, then caril-eval's rollout of the ``caril`` arm (LeRobot preprocessing, select_action with the
-correction, the per-step log) with one env and with a batch of 10 seeded envs, then computes one
-trial's metrics.
+correction, the per-step log) with one env and with batches of 10 and 30 seeded envs (30: the demo's
+scenarios per condition, the evaluator's own batch), then computes one trial's metrics.
 Run: .venv/bin/python benchmarks/closed_loop_speed.py
 """
 
@@ -51,7 +51,7 @@ def closed_loop(loaded: LoadedPolicy, world: World, trials: int) -> tuple[float,
 def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads")
     print(f"{'backbone':9} {'size':>4} {'env alone':>10} {'B=1 steps/s':>12} {'ratio':>6} {'B=10 steps/s':>13}"
-          f" {'ratio':>6} {'metrics s/trial':>16} {'of drive time':>14}")  # fmt: skip
+          f" {'ratio':>6} {'B=30 steps/s':>13} {'ratio':>6} {'metrics s/trial':>16} {'of drive time':>14}")  # fmt: skip
     for backbone, size in CASES:
         policy, pre, post = untrained_policy(backbone, size)
         with torch.no_grad():  # steer exactly 0 and be sure of it: whole episodes on the straight route
@@ -64,12 +64,14 @@ def main() -> None:
         alone = env_alone(world, 600)
         single, (trial,), single_trial_seconds = closed_loop(loaded, world, 1)
         batched, _, _ = closed_loop(loaded, world, 10)
+        evaluator, _, _ = closed_loop(loaded, world, 30)
         start = time.perf_counter()
         trial_metrics(trial, N_POINTS, world.policy_frequency)
         metrics = time.perf_counter() - start
         print(
             f"{backbone:9} {size:4d} {alone:10.0f} {single:12.0f} {single / alone:6.2f} {batched:13.0f}"
-            f" {batched / alone:6.2f} {metrics:16.3f} {metrics / single_trial_seconds:14.2f}"
+            f" {batched / alone:6.2f} {evaluator:13.0f} {evaluator / alone:6.2f} {metrics:16.3f}"
+            f" {metrics / single_trial_seconds:14.2f}"
         )
     print(f"limit: the env alone (ratio 1.0); metrics at {N_POINTS} points against the trial's own drive time")
 

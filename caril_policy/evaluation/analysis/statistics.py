@@ -142,6 +142,7 @@ def is_primary(a: str, b: str) -> bool:
 def _adjust(members: list[dict], family_name: str) -> None:
     for member in members:
         member["family"] = family_name
+        member["p_adjusted"] = 1.0  # untested: no test, nothing to adjust
     tested = [m for m in members if m["tested"]]
     if tested:
         adjusted = multipletests([m["p_value"] for m in tested], method=FAMILIES[family_name])[1]
@@ -161,7 +162,7 @@ def adjust_pairs(conditions: dict, primary: dict, axis_levels: set[str]) -> dict
             if "__vs__" not in key:
                 continue
             tested = bool(pair["rescued"] + pair["lost"])
-            pair.update(p_value=tested_p(pair), p_adjusted=1.0, tested=tested)
+            pair.update(p_value=tested_p(pair), tested=tested)
             if is_primary(*key.split("__vs__")) and name not in axis_levels:
                 primary.setdefault(key, {})[name] = pair
                 continue
