@@ -23,12 +23,12 @@ import socket
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from caril_policy.cli_support import UsageError
+from caril_policy.cli_support import StoppedError, UsageError
 
 EXECUTORS = ("local", "ray")
 INSTALL = 'pip install "lerobot_policy_caril[ray]"'
 MAX_RETRIES = 2  # runs of a task after its worker died, before the job is reported as failed
-TEST_KILL_ENV = "CARIL_TEST_KILL_RAY_WORKER"
+TEST_KILL_ENV = "CARIL_TEST_KILL_WORKER"
 
 
 @dataclass(frozen=True)
@@ -52,8 +52,8 @@ class Executor:
 LOCAL = Executor()  # the default: each command's own pool
 
 
-class WorkerLostError(RuntimeError):
-    """A job's Ray worker died on every try."""
+class WorkerLostError(StoppedError):
+    """A job's Ray worker died on every try (its message names the job; each command adds what to do)."""
 
 
 def add_executor_arguments(parser) -> None:
@@ -136,7 +136,7 @@ def _run_task(function: Callable, initializer: Callable, shared: list, position:
     reference, in a list so that Ray does not fetch them for every task), then ``function(item)``."""
     import ray
 
-    _kill_hook(position)
+    kill_hook(position)
     run = shared[0].hex()
     if _INITIALIZED.get("run") != run:
         initializer(*ray.get(shared[0]))
@@ -144,9 +144,10 @@ def _run_task(function: Callable, initializer: Callable, shared: list, position:
     return function(item)
 
 
-def _kill_hook(position: int) -> None:
-    """Test hook ``CARIL_TEST_KILL_RAY_WORKER=<position>:<tries>:<directory>``: the worker that starts the job
-    at ``position`` SIGKILLs itself on its first ``tries`` tries (counted by files in ``directory``)."""
+def kill_hook(position: int) -> None:
+    """Test hook ``CARIL_TEST_KILL_WORKER=<position>:<tries>:<directory>``: the worker (a Ray worker, or one of
+    caril-eval's pool) that starts the job at ``position`` SIGKILLs itself on its first ``tries`` tries (counted
+    by files in ``directory``)."""
     value = os.environ.get(TEST_KILL_ENV)
     if not value:
         return

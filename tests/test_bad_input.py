@@ -408,18 +408,20 @@ class _DiesWhenUnpickled:
 
 
 def test_a_dead_evaluation_worker_ends_in_one_sentence_saying_what_to_do(tmp_path, capsys):
+    """The pool's part of the sentence; caril-eval adds how many finished jobs are kept and to run the same
+    command again (tests/test_ray.py::test_caril_eval_with_a_killed_pool_worker_keeps_the_finished_jobs_...)."""
     jobs = [Job(i, f"run_{i}", "regression", f"run_{i}", keep=False) for i in range(2)]
     contexts = {job.source: _DiesWhenUnpickled() for job in jobs}
 
     def main(argv):
-        run_jobs(jobs, contexts, None, "final", tmp_path, workers=2, progress=lambda: None)
+        run_jobs(jobs, contexts, None, "final", tmp_path, workers=2, finished=lambda *_: None)
         return 0
 
     assert cli_support.run_command("caril-eval", main, []) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err
-    assert err.startswith("caril-eval: an evaluation worker process died (killed, or out of memory) after 0 of 2")
-    assert "run the same command again" in err
+    assert err.startswith("caril-eval: an evaluation worker process died (killed, or out of memory; fewer --workers ")
+    assert "need less) after 0 of 2 arm x run jobs" in err
 
 
 # 12. lerobot-train with a Hub repo id while offline

@@ -1,6 +1,8 @@
 """caril-eval and caril-collect on a Ray cluster that the test starts (``ray start --head`` on 127.0.0.1, 2 CPUs)
 and stops: the same bytes as the local pool, a killed worker's job retried by Ray or reported with the finished
-jobs kept for the rerun, and ``--executor ray`` refused before any work where Ray is not installed."""
+jobs kept for the rerun, and ``--executor ray`` refused before any work where Ray is not installed. Also
+caril-eval's rerun after a killed worker, on the local pool and on Ray: only the missing jobs run, and the output
+is the uninterrupted run's, byte for byte."""
 
 from __future__ import annotations
 
@@ -16,6 +18,10 @@ import pytest
 
 from caril_policy.data.collect import cli as collect
 from caril_policy.data.collect.shards import staging_dir_for
+from caril_policy.evaluation.cli import build_parser
+from caril_policy.evaluation.closed_loop.job_cache import RESULT, JobCache, cache_dir_for
+from caril_policy.evaluation.closed_loop.jobs import checkpoint_jobs
+from caril_policy.evaluation.plan import build_plan
 from caril_policy.executor import INSTALL, TEST_KILL_ENV
 from tests.test_data_support import read_table
 
@@ -26,6 +32,7 @@ COLLECT = [
     "--steering-range", 30, "--seed", 7, "--repo-id", "local/tiny",
 ]  # fmt: skip
 EVAL = ["--arms", "caril,regression", "--conditions", "nominal", "--scenarios", 2, "--n-points", 50]
+THREE_JOBS = ["--arms", "caril,regression,classification_only", *EVAL[2:]]  # the third starts once one has finished
 RUN_SPECIFIC = ("command", "workers", "timing")  # the keys of caril.json that name the run, not the data
 
 
@@ -141,6 +148,88 @@ def test_caril_eval_on_ray_writes_the_local_pools_bytes_and_ray_reruns_a_killed_
     files = same_files(local, on_ray)
     assert {"results.json", "trials.csv", "report.md"} <= set(files)
     assert any(name.startswith("trials/") for name in files)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(trained, tmp_path_factory) -> Path:
+    """The three-job caril-eval, uninterrupted, on the local pool."""
+    out = tmp_path_factory.mktemp("uninterrupted") / "eval"
+    run("caril_policy.evaluation.cli", "--train-dir", trained, *THREE_JOBS, "--workers", 2, "--output", out)
+    return out
+
+
+def caril_eval(*args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """The caril-eval console script (its failures end in one sentence) in a fresh interpreter."""
+    code = "import sys; from caril_policy.cli_support import caril_eval; sys.exit(caril_eval())"
+    return subprocess.run(
+        [sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, timeout=600, env=env
+    )
+
+
+def job_keys(*args) -> set[str]:
+    """The cache keys of every job of the caril-eval command line ``args``, computed as the command does."""
+    plan = build_plan(**vars(build_parser().parse_args(list(map(str, args)))))
+    cache = JobCache(plan)
+    return {cache.key(label, job) for label in plan.labels for job in checkpoint_jobs(plan, label)}
+
+
+def killed_then_rerun(trained: Path, uninterrupted: Path, tmp_path: Path, *where) -> str:
+    """caril-eval ``where`` with the third job's worker killed on every try, then the same command again: the
+    failure's last line (checked: one sentence, the finished jobs kept) once the rerun is checked (it runs only the
+    missing jobs, its output is the uninterrupted run's bytes, and the cache is gone)."""
+    out = tmp_path / "eval"
+    base = ["--train-dir", trained, *THREE_JOBS, "--output", out]
+    args = [*base, *where]
+    failed = caril_eval(*args, env={**os.environ, TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"})
+    assert failed.returncode == 1 and "Traceback" not in failed.stderr, failed.stderr[-3000:]
+    cache = cache_dir_for(out)
+    kept = [entry for entry in cache.iterdir() if (entry / RESULT).is_file()]
+    assert 1 <= len(kept) <= 2 and sorted(p.name for p in cache.iterdir()) == sorted(p.name for p in kept)
+    last = failed.stderr.strip().splitlines()[-1]
+    assert last.startswith("caril-eval: ") and last.endswith("(set CARIL_DEBUG=1 to see the traceback)")
+    job = "jobs are" if len(kept) > 1 else "job is"
+    assert f"; {len(kept)} finished arm x run {job} kept in {cache}: run the same command again to finish" in last
+    assert not out.exists() and not out.with_name("eval.partial").exists()  # issue 22: nothing that looks finished
+    assert {p.name for p in kept} < job_keys(*base)  # the same keys whichever executor runs the jobs
+    resumed = caril_eval(*args)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert (
+        f"{len(kept)} of 3 arm x run jobs kept from an earlier try in {cache}, {3 - len(kept)} to run" in resumed.stdout
+    )
+    same_files(uninterrupted, out)
+    assert not cache.exists()
+    return last
+
+
+def test_caril_eval_with_a_killed_pool_worker_keeps_the_finished_jobs_and_the_rerun_runs_only_the_rest(
+    trained, uninterrupted, tmp_path
+):
+    last = killed_then_rerun(trained, uninterrupted, tmp_path, "--workers", 2)
+    assert "an evaluation worker process died (killed, or out of memory; fewer --workers need less) after" in last
+
+
+def test_a_changed_plan_or_checkpoint_reuses_no_kept_job(trained, tmp_path):
+    args = ["--train-dir", trained, *THREE_JOBS, "--output", tmp_path / "eval"]
+    keys = job_keys(*args)
+    assert len(keys) == 3 and job_keys(*args, "--workers", 2) == keys  # where the jobs run is not part of it
+    assert not keys & job_keys(*args, "--seed", 1)
+    weights = next(trained.rglob("model.safetensors"))
+    status = weights.stat()
+    try:
+        os.utime(weights, ns=(status.st_atime_ns, status.st_mtime_ns + 1_000_000_000))  # a retrained checkpoint
+        assert not keys & job_keys(*args)
+    finally:
+        os.utime(weights, ns=(status.st_atime_ns, status.st_mtime_ns))
+    assert job_keys(*args) == keys
+
+
+def test_caril_eval_on_ray_with_a_lost_worker_names_the_job_and_the_rerun_runs_only_the_rest(
+    trained, uninterrupted, ray_address, tmp_path
+):
+    last = killed_then_rerun(trained, uninterrupted, tmp_path, "--executor", "ray", "--ray-address", ray_address)
+    run_name = trained.resolve().name
+    assert f"caril-eval: the classification_only arm of run {run_name} (checkpoint " in last
+    assert "its Ray worker was lost 3 times (" in last
 
 
 def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_resume_completes(

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from caril_policy.caril_metadata import read_caril_metadata, write_text_atomic
-from caril_policy.cli_support import UsageError
+from caril_policy.cli_support import StoppedError, UsageError
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.dagger.comparison import FIGURE, collect_results, findings, plot_curves, report
 from caril_policy.dagger.rounds import Settings, run_rounds
@@ -198,6 +198,10 @@ def run_dagger(settings: Settings, noise: dict, output: Path, overwrite: bool, r
     except KeyboardInterrupt:
         print(f"\ninterrupted: finished stages stay in {output}; rerun the same command with --resume", file=sys.stderr)
         return 130
+    except StoppedError as error:  # a lost Ray worker: one sentence (cli_support.run_command)
+        raise StoppedError(
+            f"{error}; the finished stages stay in {output}: rerun the same command with --resume to finish"
+        ) from error
     results = collect_results(settings, output) | {"timing": _timing(output, resume, started)}
     write_text_atomic(output / "results.json", json.dumps(to_jsonable(results), indent=2))
     plot_curves(results, output / FIGURE)

@@ -4,7 +4,9 @@
 load runs -> offline predictions and quality -> arm contexts -> closed-loop jobs -> statistics
 -> results.json -> report and figures.
 
-A run writes into ``<output>.partial``, which replaces ``output`` only when every stage is done.
+A run writes into ``<output>.partial``, which replaces ``output`` only when every stage is done; a run that
+fails removes it, but keeps its finished closed-loop jobs in ``<output>.jobs`` for the rerun
+(:mod:`~caril_policy.evaluation.closed_loop.job_cache`), which is removed once the output is in place.
 """
 
 import shutil
@@ -13,6 +15,7 @@ from collections.abc import Callable, Sequence
 
 from caril_policy.evaluation.analysis.checkpoint_results import analyse
 from caril_policy.evaluation.closed_loop.contexts import build_contexts
+from caril_policy.evaluation.closed_loop.job_cache import cache_dir_for
 from caril_policy.evaluation.closed_loop.jobs import drive
 from caril_policy.evaluation.loading import load_runs
 from caril_policy.evaluation.offline.predictions import predict_offline
@@ -49,4 +52,5 @@ def run_pipeline(plan: EvalPlan, stages: Sequence[Stage] | None = None) -> dict:
     if plan.output.exists():
         shutil.rmtree(plan.output)
     output.rename(plan.output)
+    shutil.rmtree(cache_dir_for(plan.output), ignore_errors=True)
     return {"results": evaluation.results, "seconds": round(time.perf_counter() - started, 1)}

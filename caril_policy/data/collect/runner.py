@@ -9,6 +9,7 @@ from typing import Any
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from caril_policy.cli_support import StoppedError
 from caril_policy.data.collect.aggregation import aggregate
 from caril_policy.data.collect.collection_plan import new_plan, plan_for_run
 from caril_policy.data.collect.recording import record_pending
@@ -63,6 +64,12 @@ def collect(
             file=sys.stderr,
         )
         return 130
+    except StoppedError as error:  # a lost worker: one sentence (cli_support.run_command)
+        done = len(staging.finished())
+        raise StoppedError(
+            f"{error}; the {done} finished episodes stay in {staging.root}: rerun the same command with --resume to "
+            "finish"
+        ) from error
     except Exception:
         done = len(staging.finished())
         print(

@@ -11,13 +11,14 @@ same whatever the number of workers (tested). With ``--executor ray`` the same j
 from __future__ import annotations
 
 import pickle
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from caril_policy.cli_support import StoppedError
 from caril_policy.evaluation.closed_loop.arms import ArmContext
 from caril_policy.evaluation.closed_loop.experiment import Protocol, run_arm
-from caril_policy.executor import LOCAL, Executor, run_on_ray
+from caril_policy.executor import LOCAL, Executor, kill_hook, run_on_ray
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,11 @@ def _run_job(job: Job):
     )
 
 
+def _run_pool_job(position: int, job: Job):
+    kill_hook(position)
+    return _run_job(job)
+
+
 def run_jobs(
     jobs: list[Job],
     contexts: dict[str, ArmContext],
@@ -59,10 +65,11 @@ def run_jobs(
     label: str,
     logs_dir: Path,
     workers: int,
-    progress,
+    finished: Callable[[Job, tuple], None],
     executor: Executor = LOCAL,
 ) -> list:
-    """Each job's :func:`run_arm` result, in the order of ``jobs``; ``progress()`` is called as each finishes.
+    """Each job's :func:`run_arm` result, in the order of ``jobs``; ``finished(job, result)`` is called as each
+    finishes.
     ``workers`` > 1 runs them in that many spawned processes (the contexts are sent to each once), and an
     ``executor`` on Ray as Ray tasks; the first job that fails stops the rest and raises its error (a
     :class:`StoppedError` for a local worker that died)."""
@@ -72,14 +79,14 @@ def run_jobs(
         def describe(job: Job) -> str:
             return f"the {job.arm} arm of run {job.run} (checkpoint {label})"
 
-        return run_on_ray(_run_job, jobs, _init_pool_worker, initargs, executor, lambda *_: progress(), describe)
+        return run_on_ray(_run_job, jobs, _init_pool_worker, initargs, executor, finished, describe)
     workers = max(1, min(workers, len(jobs)))
     if workers == 1:
         _init_worker(contexts, protocol, label, logs_dir)
         results = []
         for job in jobs:
             results.append(_run_job(job))
-            progress()
+            finished(job, results[-1])
         return results
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -92,19 +99,20 @@ def run_jobs(
         # Plain pickle: multiprocessing's own would share every tensor through a file descriptor.
         initargs=(pickle.dumps(contexts), protocol, label, logs_dir),
     )
-    finished = 0
+    done = 0
     try:
-        futures = {executor.submit(_run_job, job): position for position, job in enumerate(jobs)}
+        futures = {executor.submit(_run_pool_job, position, job): position for position, job in enumerate(jobs)}
         results = [None] * len(jobs)
         for future in as_completed(futures):
-            results[futures[future]] = future.result()
-            finished += 1
-            progress()
+            position = futures[future]
+            results[position] = future.result()
+            done += 1
+            finished(jobs[position], results[position])
         return results
     except BrokenProcessPool:
         raise StoppedError(
-            f"an evaluation worker process died (killed, or out of memory) after {finished} of {len(jobs)} arm x run "
-            "jobs; nothing was written to the output: run the same command again (fewer --workers need less memory)"
+            f"an evaluation worker process died (killed, or out of memory; fewer --workers need less) after {done} of "
+            f"{len(jobs)} arm x run jobs"
         ) from None
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
