@@ -29,6 +29,7 @@ from caril_policy.data.metadata import (
     read_caril_metadata,
 )
 from caril_policy.data.prepare import cli as prepare
+from caril_policy.executor import TEST_KILL_ENV
 from caril_policy.sim import CarilDrivingEnv, World, draw_scenario
 from caril_policy.sim.roads import town_route
 from tests.test_data_support import decode_png, read_table
@@ -203,6 +204,23 @@ def test_hard_kill_keeps_finished_episodes_and_resume_completes(collected, tmp_p
     for shard in shards:  # every finished episode is a loadable LeRobotDataset
         ds = LeRobotDataset("local/shard", root=shard)
         assert ds.meta.total_episodes == 1 and len(ds) == ds.meta.total_frames > 0
+    assert run(out, "--resume") == 0
+    assert table(out) == table(collected)
+    assert not staging.exists()
+
+
+def test_a_killed_worker_ends_in_one_sentence_and_resume_completes(collected, tmp_path):
+    out, staging = tmp_path / "killed", staging_dir_for(tmp_path / "killed")
+    env = {**os.environ, TEST_KILL_ENV: f"3:1:{tmp_path / 'tries'}"}  # the worker that starts episode 3 dies
+    script = "import sys; from caril_policy.cli_support import caril_collect; sys.exit(caril_collect())"
+    command = [sys.executable, "-c", script, "--output", str(out), *BASE, "--workers", "2"]
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("caril-collect: a recording worker process died (killed, or out of memory; fewer --workers")
+    assert f"finished episodes stay in {staging}: rerun the same command with --resume to finish" in last
+    shards = sorted(path.name for path in (staging / "shards").iterdir())
+    assert "episode-000003" not in shards and 1 <= len(shards) < EPISODES
     assert run(out, "--resume") == 0
     assert table(out) == table(collected)
     assert not staging.exists()

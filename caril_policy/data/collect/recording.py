@@ -11,10 +11,11 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from caril_policy.cli_support import StoppedError
 from caril_policy.data.collect.dart import drive, episode_route, make_env
 from caril_policy.data.collect.shards import Staging
 from caril_policy.data.metadata import build_task, raw_frame, uses_video
-from caril_policy.executor import LOCAL, Executor, run_on_ray
+from caril_policy.executor import LOCAL, Executor, kill_hook, run_on_ray
 from caril_policy.lerobot_patches import cache_task_index, lerobot_speedups, quiet_datasets
 
 TEST_INTERRUPT_ENV = "CARIL_COLLECT_TEST_INTERRUPT"
@@ -27,7 +28,7 @@ def _init_worker(plan: dict[str, Any], staging_root: str, in_pool: bool) -> None
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
         _die_with_parent()
     _WORKER.clear()
-    _WORKER.update(plan=plan, staging=Staging(Path(staging_root)), envs={})
+    _WORKER.update(plan=plan, staging=Staging(Path(staging_root)), envs={}, in_pool=in_pool)
 
 
 def _die_with_parent() -> None:
@@ -44,6 +45,8 @@ def _die_with_parent() -> None:
 
 
 def _record_task(episode: dict[str, Any]) -> dict[str, Any]:
+    if _WORKER["in_pool"]:
+        kill_hook(episode["plan_index"])
     with lerobot_speedups(), quiet_datasets():
         return record_episode(episode, _WORKER["plan"], _WORKER["staging"], _WORKER["envs"])
 
@@ -122,6 +125,7 @@ def record_pending(
     """Record every planned episode that has no finished shard yet (in ``workers`` processes, or on Ray)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     import tqdm as tqdm_module
     from tqdm import tqdm
@@ -181,8 +185,13 @@ def record_pending(
             for episode in pending:
                 finished(_record_task(episode))
         else:
-            for future in as_completed(futures):
-                finished(future.result())
+            try:
+                for future in as_completed(futures):
+                    finished(future.result())
+            except BrokenProcessPool:
+                raise StoppedError(
+                    "a recording worker process died (killed, or out of memory; fewer --workers need less)"
+                ) from None
     except BaseException:
         if pool is not None:
             # Ctrl-C or an error: queued episodes are cancelled, the ones in progress are finished
