@@ -158,12 +158,19 @@ def uninterrupted(trained, tmp_path_factory) -> Path:
     return out
 
 
-def caril_eval(*args, env: dict | None = None) -> subprocess.CompletedProcess:
-    """The caril-eval console script (its failures end in one sentence) in a fresh interpreter."""
-    code = "import sys; from caril_policy.cli_support import caril_eval; sys.exit(caril_eval())"
-    return subprocess.run(
-        [sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, timeout=600, env=env
-    )
+def console(script: str, *args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """A console script (``caril_eval``, ...: its failures end in one sentence) in a fresh interpreter."""
+    code = f"import sys; from caril_policy.cli_support import {script}; sys.exit({script}())"
+    command = [sys.executable, "-c", code, *map(str, args)]
+    return subprocess.run(command, capture_output=True, text=True, timeout=600, env=env)
+
+
+def one_sentence(failed: subprocess.CompletedProcess, prog: str) -> str:
+    """The last line of a command that failed with one sentence and no traceback."""
+    assert failed.returncode == 1 and "Traceback" not in failed.stderr, failed.stderr[-3000:]
+    last = failed.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"{prog}: ") and last.endswith("(set CARIL_DEBUG=1 to see the traceback)")
+    return last
 
 
 def job_keys(*args) -> set[str]:
@@ -180,18 +187,17 @@ def killed_then_rerun(trained: Path, uninterrupted: Path, tmp_path: Path, *where
     out = tmp_path / "eval"
     base = ["--train-dir", trained, *THREE_JOBS, "--output", out]
     args = [*base, *where]
-    failed = caril_eval(*args, env={**os.environ, TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"})
-    assert failed.returncode == 1 and "Traceback" not in failed.stderr, failed.stderr[-3000:]
+    last = one_sentence(
+        console("caril_eval", *args, env={**os.environ, TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"}), "caril-eval"
+    )
     cache = cache_dir_for(out)
     kept = [entry for entry in cache.iterdir() if (entry / RESULT).is_file()]
     assert 1 <= len(kept) <= 2 and sorted(p.name for p in cache.iterdir()) == sorted(p.name for p in kept)
-    last = failed.stderr.strip().splitlines()[-1]
-    assert last.startswith("caril-eval: ") and last.endswith("(set CARIL_DEBUG=1 to see the traceback)")
     job = "jobs are" if len(kept) > 1 else "job is"
     assert f"; {len(kept)} finished arm x run {job} kept in {cache}: run the same command again to finish" in last
     assert not out.exists() and not out.with_name("eval.partial").exists()  # issue 22: nothing that looks finished
     assert {p.name for p in kept} < job_keys(*base)  # the same keys whichever executor runs the jobs
-    resumed = caril_eval(*args)
+    resumed = console("caril_eval", *args)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert (
         f"{len(kept)} of 3 arm x run jobs kept from an earlier try in {cache}, {3 - len(kept)} to run" in resumed.stdout
@@ -238,11 +244,11 @@ def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_res
     out = tmp_path / "tiny"
     always = {TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"}  # the third episode's worker dies on every try
     args = ["--output", out, *COLLECT, "--executor", "ray", "--ray-address", ray_address]
-    failed = run("caril_policy.data.collect.cli", *args, env={**os.environ, **always}, check=False)
-    assert failed.returncode == 1, failed.stderr[-3000:]
-    assert "episode 2 (town_a one_turn" in failed.stderr and "Ray worker was lost 3 times" in failed.stderr
+    last = one_sentence(console("caril_collect", *args, env={**os.environ, **always}), "caril-collect")
+    assert last.startswith("caril-collect: episode 2 (town_a one_turn") and "Ray worker was lost 3 times" in last
     staging = staging_dir_for(out)
-    assert "finished episodes stay in" in failed.stderr and not out.exists()
+    assert f"finished episodes stay in {staging}: rerun the same command with --resume to finish" in last
+    assert not out.exists()
     kept = sorted(p.name for p in (staging / "shards").iterdir())
     # Episode 2 starts when a CPU frees, so one episode at least has finished (and is kept) before it fails.
     assert "episode-000002" not in kept and 1 <= len(kept) <= 3
@@ -252,7 +258,9 @@ def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_res
     assert not staging.exists()
 
 
-def test_caril_dagger_on_ray_runs_its_chains_side_by_side_with_the_local_runs_results(trained, ray_address, tmp_path):
+def test_caril_dagger_on_ray_names_a_lost_chain_and_resumed_gives_the_local_runs_results(
+    trained, ray_address, tmp_path
+):
     dagger = [
         "--checkpoint", trained, "--dataset", trained.parent / "prepared" / "train", "--strategies", "bc,dagger",
         "--rounds", 1, "--labels-per-round", 20, "--scenarios-per-round", 1, "--steps-per-round", 2,
@@ -260,10 +268,15 @@ def test_caril_dagger_on_ray_runs_its_chains_side_by_side_with_the_local_runs_re
     ]  # fmt: skip
     local, on_ray = tmp_path / "local", tmp_path / "ray"
     run("caril_policy.dagger.cli", *dagger, "--output", local)
-    run("caril_policy.dagger.cli", *dagger, "--output", on_ray, "--executor", "ray", "--ray-address", ray_address)
+    on_ray_args = [*dagger, "--output", on_ray, "--executor", "ray", "--ray-address", ray_address]
+    always = {TEST_KILL_ENV: f"2:9:{tmp_path / 'tries'}"}  # the dagger chain's worker dies on every try
+    last = one_sentence(console("caril_dagger", *on_ray_args, env={**os.environ, **always}), "caril-dagger")
+    assert last.startswith("caril-dagger: the dagger rounds of ") and "Ray worker was lost 3 times" in last
+    assert f"the finished stages stay in {on_ray}: rerun the same command with --resume to finish" in last
+    run("caril_policy.dagger.cli", *on_ray_args, "--resume")
     results = [json.loads((out / "results.json").read_text()) for out in (local, on_ray)]
     for result in results:
-        assert result.pop("timing")["invocations"] == 1
+        result.pop("timing")  # the failed try wrote no results.json, so its seconds are not counted
     assert results[0] == results[1]
     evaluations = sorted(p.relative_to(local).as_posix() for p in local.rglob("*eval.json"))
     assert len(evaluations) == 3  # the start and one round of each strategy
