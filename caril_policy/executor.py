@@ -145,9 +145,9 @@ def _run_task(function: Callable, initializer: Callable, shared: list, position:
 
 
 def kill_hook(position: int) -> None:
-    """Test hook ``CARIL_TEST_KILL_WORKER=<position>:<tries>:<directory>``: the worker (a Ray worker, or one of
-    caril-eval's pool) that starts the job at ``position`` SIGKILLs itself on its first ``tries`` tries (counted
-    by files in ``directory``)."""
+    """Test hook ``CARIL_TEST_KILL_WORKER=<position>:<tries>:<directory>``: the worker (Ray's, or one of caril-eval's
+    local pool; caril-collect's local pool calls it with the episode's plan index) that starts the job at
+    ``position`` SIGKILLs itself on its first ``tries`` tries (counted by files in ``directory``)."""
     value = os.environ.get(TEST_KILL_ENV)
     if not value:
         return
