@@ -46,6 +46,17 @@ The rover (LeRobot's ``earthrover_mini_plus`` robot), both installed when LeRobo
   ``lerobot-rollout``, ``build_rollout_context`` is rebuilt from its own source with those two filters also
   keeping every scalar feature of an ``earthrover_mini_plus``.
 
+LeRobot's own ACT (``--policy.type=act``) on a camera-only dataset with a 1-D action (CARIL's), both installed
+when LeRobot imports the plugin (:func:`install_act_for_driving_datasets`); any other ACT input runs as shipped:
+
+* ``act_scalar_action``: LeRobot stores a feature of shape ``(1,)`` as a scalar column, so a chunk of 1-D
+  actions reaches ``ACTPolicy.forward`` as ``(B, chunk)``, not ``(B, chunk, 1)``: the VAE encoder's
+  ``Linear(1, dim_model)`` fails (``mat1 and mat2 shapes cannot be multiplied (Bxchunk and 1xdim_model)``) and
+  the L1 loss would broadcast to ``(B, chunk, chunk)``. The action gets its last axis back.
+* ``act_without_state``: ``ACT.forward`` reads ``batch["observation.state"].device`` even when the policy has no
+  state input (``KeyError: 'observation.state'`` in ``lerobot-eval``, and in training with the VAE). Without a
+  state input, an empty ``(B, 0)`` tensor on the images' device stands in for it; it is read for its device only.
+
 These, the world check, the training checks and the one-line config errors change behaviour (what is
 refused, and how); the others only speed.
 """
@@ -122,6 +133,8 @@ PINNED: dict[str, tuple[PinnedSource, ...]] = {
         PinnedSource("lerobot.robots.earthrover_mini_plus:EarthRoverMiniPlus.__init__", "e33fdb7f23f52e30"),
     ),
     "rollout_rover_features": (PinnedSource("lerobot.rollout.context:build_rollout_context", "a2d8af4e4b2fad47"),),
+    "act_scalar_action": (PinnedSource("lerobot.policies.act.modeling_act:ACTPolicy.forward", "651b631d86f650e7"),),
+    "act_without_state": (PinnedSource("lerobot.policies.act.modeling_act:ACT.forward", "b07a945bf46ca50a"),),
 }
 
 
@@ -514,3 +527,30 @@ def install_lerobot_rollout_rover_features() -> bool:
         owner.build_rollout_context = patched
     logging.getLogger(__name__).debug("lerobot-rollout: earthrover features kept")
     return True
+
+
+# ----------------------------------------------------------------------------------------------
+# LeRobot's ACT on CARIL's datasets
+
+
+def install_act_for_driving_datasets() -> bool:
+    """Wrap ``ACTPolicy.forward`` (a 1-D action chunk gets its action axis back) and ``ACT.forward`` (an empty
+    stand-in ``observation.state`` when the policy has none), see the module docs. True if both are installed."""
+    import torch
+    from lerobot.policies.act.modeling_act import ACT, ACTPolicy
+    from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+    def policy_forward(original, policy, batch, *args, **kwargs):
+        action = batch.get(ACTION)
+        if isinstance(action, torch.Tensor) and action.ndim == 2 and tuple(policy.config.action_feature.shape) == (1,):
+            batch = {**batch, ACTION: action.unsqueeze(-1)}
+        return original(policy, batch, *args, **kwargs)
+
+    def model_forward(original, model, batch, *args, **kwargs):
+        if OBS_STATE not in batch and model.config.robot_state_feature is None:
+            reference = batch[OBS_IMAGES][0] if OBS_IMAGES in batch else batch[OBS_ENV_STATE]
+            batch = {**batch, OBS_STATE: reference.new_empty((reference.shape[0], 0))}
+        return original(model, batch, *args, **kwargs)
+
+    scalar = _wrap(ACTPolicy, "forward", "act_scalar_action", policy_forward)
+    return _wrap(ACT, "forward", "act_without_state", model_forward) and scalar
