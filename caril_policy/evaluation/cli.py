@@ -72,6 +72,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="a lerobot-train run with --policy.classification_loss_weight=0 (repeatable, one per run, in the "
         "order of --train-dir), for the regression_only arm",
     )
+    source.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        metavar="NAME=TRAIN_DIR",
+        help="a LeRobot policy's lerobot-train output_dir (e.g. act=outputs/train_act/seed_1) as the arm NAME, its "
+        "last checkpoint (repeatable: one per run, in the order of --train-dir; another NAME adds another arm)",
+    )
     source.add_argument("--mc-passes", type=int, default=MC_PASSES, help="MC-dropout passes")
     handover = parser.add_argument_group("hand-over to the expert (arms handover:<score>:<rate>)")
     handover.add_argument(

@@ -4,17 +4,18 @@
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from caril_policy.cli_support import UsageError
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.evaluation.checkpoints import train_dir_checkpoints, trained_world, training_dataset_root
 from caril_policy.evaluation.closed_loop.arm_names import HANDOVER, handover_name
-from caril_policy.evaluation.closed_loop.arms import check_arms
+from caril_policy.evaluation.closed_loop.arms import ARMS, check_arms
 from caril_policy.evaluation.closed_loop.conditions import check_conditions
 from caril_policy.evaluation.closed_loop.experiment import Protocol
 from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE
+from caril_policy.evaluation.closed_loop.lerobot_arm import check_drivable, parse_policy_flags, policy_runs
 from caril_policy.executor import Executor, connect, make_executor
 from caril_policy.modeling_caril import check_checkpoint_weights
 from caril_policy.sim.roads import TOWNS
@@ -37,6 +38,7 @@ class EvalPlan:
     workers: int  # closed-loop processes
     executor: Executor  # where the closed-loop jobs run: the local pool or Ray
     output: Path
+    policies: dict[str, dict[str, str]] = field(default_factory=dict)  # --policy NAME -> run -> pretrained_model
 
     @property
     def labels(self) -> list[str]:
@@ -81,6 +83,7 @@ def build_plan(
     offline_set: list[str],
     regression_only_dir: list[Path],
     mc_passes: int,
+    policy: list[str],
     handover_scores: str,
     handover_rates: str,
     handover_hold: int,
@@ -116,7 +119,8 @@ def build_plan(
     try:
         checked_conditions = check_conditions(split(conditions))
         extra_arms = handover_arms(handover_scores, handover_rates)
-        checked_arms = check_arms(split(arms) + extra_arms)
+        policies = parse_policy_flags(policy, reserved=set(ARMS))
+        checked_arms = check_arms(split(arms) + extra_arms + list(policies), policies=policies)
         checked_handover_conditions = tuple(c.name for c in check_conditions(split(handover_conditions)))
     except ValueError as error:
         raise UsageError(str(error)) from error
@@ -134,6 +138,7 @@ def build_plan(
     if mc_passes < 2:
         raise UsageError(f"--mc-passes must be at least 2, got {mc_passes}")
     baselines = _baseline_runs(regression_only_dir, checkpoints, runs)
+    lerobot_runs = policy_runs(policies, list(runs))
     sets = _offline_sets(offline_set)
     for arm in checked_arms:
         missing = {
@@ -162,8 +167,12 @@ def build_plan(
     test_root = test_dataset or (data_root.parent / "test" if data_root is not None else None)
     if test_root is None or not (test_root / "meta" / "info.json").is_file():
         raise UsageError(f"no test split at {test_root}; pass --test-dataset <prepared>/test")
+    world = worlds.pop()
+    for name, paths in lerobot_runs.items():
+        for path in paths.values():
+            check_drivable(name, path, world)
     protocol = Protocol(
-        world=worlds.pop(),
+        world=world,
         arms=tuple(arm.name for arm in checked_arms),
         conditions=tuple(checked_conditions),
         scenarios=scenarios,
@@ -192,6 +201,7 @@ def build_plan(
         workers=workers,
         executor=checked_executor,
         output=output,
+        policies=lerobot_runs,
     )
 
 

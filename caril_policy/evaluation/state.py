@@ -22,6 +22,7 @@ class CheckpointEvaluation:
     # load runs
     loaded: dict[str, LoadedPolicy] = field(default_factory=dict)  # run -> its checkpoint with this label
     baselines: dict[str, LoadedPolicy] = field(default_factory=dict)  # run -> its regression-only checkpoint
+    policies: dict[str, dict[str, LoadedPolicy]] = field(default_factory=dict)  # run -> --policy NAME -> checkpoint
     # offline predictions and quality
     frames: dict[str, dict[str, dict]] = field(default_factory=dict)  # run -> offline set -> per-frame values
     validation: dict[str, dict] | None = None  # run -> per-frame values on the validation set

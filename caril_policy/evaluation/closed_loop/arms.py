@@ -335,17 +335,24 @@ def _handover_spec(name: str) -> ArmSpec:
 
 
 def arm_spec(name: str) -> ArmSpec:
-    """The entry of :data:`ARMS`, or a hand-over arm ``handover:<score>:<rate>``."""
+    """The entry of :data:`ARMS`, a hand-over arm ``handover:<score>:<rate>``, or else a LeRobot policy's arm
+    (``--policy NAME=TRAIN_DIR``; :func:`check_arms` refuses a name that no such flag gives)."""
     if name in ARMS:
         return ARMS[name]
     if name.startswith(HANDOVER + ":"):
         return _handover_spec(name)
-    raise ValueError(f"unknown arm {name!r}; choose from {list(ARMS)} or handover:<score>:<rate>")
+    from caril_policy.evaluation.closed_loop.lerobot_arm import policy_arm_spec
+
+    return policy_arm_spec(name)
 
 
-def check_arms(names: list[str]) -> list[ArmSpec]:
+def check_arms(names: list[str], policies=()) -> list[ArmSpec]:
+    """The arms ``names``; ``policies`` are the names of LeRobot policies' arms (``--policy``)."""
     if len(set(names)) != len(names):
         raise ValueError(f"an arm is named twice in {names}")
+    for name in names:
+        if name not in ARMS and not name.startswith(HANDOVER + ":") and name not in policies:
+            raise ValueError(f"unknown arm {name!r}; choose from {list(ARMS)} or handover:<score>:<rate>")
     return [arm_spec(name) for name in names]
 
 

@@ -22,7 +22,7 @@ def build_contexts(evaluation: Evaluation) -> None:
                 policy,
                 runs=members,
                 temperature=checkpoint.quality["temperature"][run] if validation else None,
-                baselines={"regression_only": baselines[run]} if baselines else {},
+                baselines=({"regression_only": baselines[run]} if baselines else {}) | checkpoint.policies.get(run, {}),
                 mc_passes=plan.mc_passes,
                 validation=validation_scores[run] if validation_scores else None,
                 hold=plan.handover_hold,

@@ -67,7 +67,8 @@ def driving_metrics(
     share of steps in each correction case."""
     lateral = np.abs(lateral_offset)
     smoothness = float(np.abs(np.diff(applied_steering)).mean()) if len(applied_steering) > 1 else 0.0
-    shares = {f"case{case}_share": float(np.mean(cases == case)) for case in (1, 2, 3, 4)}
+    logged = not np.isnan(np.asarray(cases, dtype=float)).all()  # NaN: an arm without CARIL's correction
+    shares = {f"case{case}_share": float(np.mean(cases == case)) if logged else np.nan for case in (1, 2, 3, 4)}
     return {
         "mean_abs_lateral": float(lateral.mean()),
         "max_abs_lateral": float(lateral.max()),
