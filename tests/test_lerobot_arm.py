@@ -15,6 +15,7 @@ from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.utils.constants import ACTION
 
 from caril_policy.evaluation import cli as eval_cli
+from caril_policy.evaluation.closed_loop.arms import DIAGNOSTICS
 from caril_policy.evaluation.closed_loop.lerobot_arm import LerobotArm, load_lerobot_policy
 from caril_policy.lerobot_patches import install_act_for_driving_datasets
 from caril_policy.sim.world import World
@@ -88,7 +89,7 @@ def test_the_arm_keeps_one_action_queue_per_trial_as_select_action_does(work):
     alone (the same refills every n_action_steps), whatever rows the others take."""
     loaded = load_lerobot_policy(str(work / "act" / "checkpoints" / "last" / "pretrained_model"), World())
     images = torch.rand(8, 3, 3, 64, 64, generator=torch.Generator().manual_seed(0))  # step x trial x image
-    arm = LerobotArm(loaded)
+    arm = LerobotArm(loaded, DIAGNOSTICS)
     arm.begin([0, 1, 2])
     got = {trial: [] for trial in range(3)}
     for step in range(8):

@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from caril_policy.evaluation.closed_loop.arms import ArmContext, LoadedPolicy
+from caril_policy.evaluation.closed_loop.lerobot_arm import LoadedLerobotPolicy
 from caril_policy.evaluation.closed_loop.rollout import Trial
 from caril_policy.evaluation.plan import EvalPlan
 
@@ -22,7 +23,7 @@ class CheckpointEvaluation:
     # load runs
     loaded: dict[str, LoadedPolicy] = field(default_factory=dict)  # run -> its checkpoint with this label
     baselines: dict[str, LoadedPolicy] = field(default_factory=dict)  # run -> its regression-only checkpoint
-    policies: dict[str, dict[str, LoadedPolicy]] = field(default_factory=dict)  # run -> --policy NAME -> checkpoint
+    policies: dict[str, dict[str, LoadedLerobotPolicy]] = field(default_factory=dict)  # run -> --policy NAME -> it
     # offline predictions and quality
     frames: dict[str, dict[str, dict]] = field(default_factory=dict)  # run -> offline set -> per-frame values
     validation: dict[str, dict] | None = None  # run -> per-frame values on the validation set

@@ -34,6 +34,7 @@ from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-e
     handover_name,
 )
 from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
+from caril_policy.evaluation.closed_loop.lerobot_arm import LerobotArm, LoadedLerobotPolicy
 from caril_policy.modeling_caril import CarilPolicy
 from caril_policy.steering import bin_centers, to_action_units
 from caril_policy.uncertainty import ensemble_spread, mc_dropout, single_pass_scores
@@ -91,6 +92,7 @@ class ArmContext:
     mc_passes: int = MC_PASSES
     validation: dict[str, np.ndarray] | None = None  # each score on the validation frames (hand-over thresholds)
     hold: int = DEFAULT_HOLD  # hand-over hold time [steps]
+    policies: dict[str, LoadedLerobotPolicy] = field(default_factory=dict)  # --policy NAME -> this run's policy
 
 
 class Arm(Protocol):
@@ -341,9 +343,18 @@ def arm_spec(name: str) -> ArmSpec:
         return ARMS[name]
     if name.startswith(HANDOVER + ":"):
         return _handover_spec(name)
-    from caril_policy.evaluation.closed_loop.lerobot_arm import policy_arm_spec
+    return _lerobot_spec(name)
 
-    return policy_arm_spec(name)
+
+def _lerobot_spec(name: str) -> ArmSpec:
+    """The arm of ``--policy NAME=TRAIN_DIR``: this run's LeRobot policy of that name."""
+
+    def build(c: ArmContext) -> Arm:
+        if name not in c.policies:
+            raise ValueError(f"unknown arm {name!r}: no --policy {name}=TRAIN_DIR was given")
+        return LerobotArm(c.policies[name], DIAGNOSTICS)
+
+    return ArmSpec(name, f"a LeRobot policy checkpoint (--policy {name}=TRAIN_DIR, its own training runs)", build)
 
 
 def check_arms(names: list[str], policies=()) -> list[ArmSpec]:

@@ -1,5 +1,6 @@
 """Stage 3 of caril-eval, arm contexts: what each run's arms are built from (its checkpoint, every run's,
-the fitted temperature, the regression-only baseline, the validation scores for hand-over thresholds)."""
+the fitted temperature, the regression-only baseline, the validation scores for hand-over thresholds, the
+``--policy`` LeRobot policies)."""
 
 from caril_policy.evaluation.closed_loop.arms import ArmContext
 from caril_policy.evaluation.offline.uncertainty_quality import ensemble_frames
@@ -22,10 +23,11 @@ def build_contexts(evaluation: Evaluation) -> None:
                 policy,
                 runs=members,
                 temperature=checkpoint.quality["temperature"][run] if validation else None,
-                baselines=({"regression_only": baselines[run]} if baselines else {}) | checkpoint.policies.get(run, {}),
+                baselines={"regression_only": baselines[run]} if baselines else {},
                 mc_passes=plan.mc_passes,
                 validation=validation_scores[run] if validation_scores else None,
                 hold=plan.handover_hold,
+                policies=checkpoint.policies.get(run, {}),
             )
             for run, policy in loaded.items()
         }

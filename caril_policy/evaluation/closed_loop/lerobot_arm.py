@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import re
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -94,10 +96,18 @@ def check_drivable(name: str, path: str, world: World) -> None:
         )
 
 
-def load_lerobot_policy(path: str, world: World, device: str = "cpu"):
-    """The checkpoint at ``path`` with its processors, loaded as lerobot-eval loads one."""
-    from caril_policy.evaluation.closed_loop.arms import LoadedPolicy
+@dataclass(frozen=True)
+class LoadedLerobotPolicy:
+    """A LeRobot policy checkpoint with its LeRobot processors."""
 
+    path: str
+    policy: Any  # a PreTrainedPolicy
+    preprocessor: Any
+    postprocessor: Any
+
+
+def load_lerobot_policy(path: str, world: World, device: str = "cpu") -> LoadedLerobotPolicy:
+    """The checkpoint at ``path`` with its processors, loaded as lerobot-eval loads one."""
     install_act_for_driving_datasets()  # as LeRobot's commands have it (lerobot_policy_caril)
     config = PreTrainedConfig.from_pretrained(path)
     config.pretrained_path, config.device = Path(path), device
@@ -112,14 +122,15 @@ def load_lerobot_policy(path: str, world: World, device: str = "cpu"):
     preprocessor, postprocessor = make_pre_post_processors(
         config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
     )
-    return LoadedPolicy(str(path), policy, preprocessor, postprocessor)
+    return LoadedLerobotPolicy(str(path), policy, preprocessor, postprocessor)
 
 
 class LerobotArm:
-    """Steers with a LeRobot policy's actions, one action queue per trial (see the module docs)."""
+    """Steers with a LeRobot policy's actions, one action queue per trial (see the module docs); every
+    diagnostic in ``diagnostics`` but ``policy_action`` and ``expert_driving`` is NaN."""
 
-    def __init__(self, loaded):
-        self.loaded = loaded
+    def __init__(self, loaded: LoadedLerobotPolicy, diagnostics: tuple[str, ...]):
+        self.loaded, self.diagnostics = loaded, diagnostics
         self.action_steps = getattr(loaded.policy.config, "n_action_steps", 1)
         self.queues: list[deque] = []
 
@@ -129,8 +140,6 @@ class LerobotArm:
 
     @torch.no_grad()
     def act(self, observation: dict, rows: list[int], expert: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        from caril_policy.evaluation.closed_loop.arms import DIAGNOSTICS
-
         batch = self.loaded.preprocessor(observation)
         size = len(expert)
         if any(not self.queues[row] for row in rows):
@@ -141,17 +150,5 @@ class LerobotArm:
         steps = [self.queues[row].popleft() for row in rows]
         raw = torch.stack(steps + [steps[0]] * (size - len(rows)))  # padding rows: discarded by the rollout
         action = self.loaded.postprocessor(raw).cpu().numpy()
-        diagnostics = {key: np.full(size, np.nan) for key in DIAGNOSTICS if key != "policy_action"}
+        diagnostics = {key: np.full(size, np.nan) for key in self.diagnostics}
         return action, diagnostics | {"expert_driving": np.zeros(size), "policy_action": action[:, 0]}
-
-
-def policy_arm_spec(name: str):
-    """The arm of ``--policy NAME=TRAIN_DIR``: built from this run's checkpoint of that name."""
-    from caril_policy.evaluation.closed_loop.arms import ArmSpec
-
-    def build(context):
-        if name not in context.baselines:
-            raise ValueError(f"unknown arm {name!r}: no {FLAG} {name}=TRAIN_DIR was given")
-        return LerobotArm(context.baselines[name])
-
-    return ArmSpec(name, f"a LeRobot policy checkpoint ({FLAG} {name}=TRAIN_DIR, its own training runs)", build)
