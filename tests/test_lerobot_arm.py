@@ -2,6 +2,7 @@
 dataset, its checkpoint as a caril-eval arm (``--policy act=TRAIN_DIR``), and what ``--policy`` refuses."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -145,3 +146,25 @@ def test_a_bad_policy_value_is_refused_in_one_line_before_any_work(work, policy,
     error = capsys.readouterr().err.strip().splitlines()[-1]
     assert exit_info.value.code == 2 and message in error, error
     assert not output.exists()
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"input_features": {"observation.state": {"type": "STATE", "shape": [2]}}}, "reads 'observation.state'"),
+        ({"input_features": {FRONT: {"type": "VISUAL", "shape": [3, 32, 32]}}}, "sees (32, 32) images"),
+        ({"temporal_ensemble_coeff": 0.01, "n_action_steps": 1}, "act on the current frame alone"),
+    ],
+)
+def test_a_policy_the_driving_world_cannot_drive_is_refused(work, tmp_path, change, message, capsys):
+    checkpoint = tmp_path / "act" / "checkpoints" / "000002"
+    shutil.copytree(work / "act" / "checkpoints" / "000002", checkpoint)
+    config_file = checkpoint / "pretrained_model" / "config.json"
+    config = json.loads(config_file.read_text())
+    config["input_features"] |= change.pop("input_features", {})
+    config_file.write_text(json.dumps(config | change))
+    flags = ["--train-dir", str(work / "caril"), "--policy", f"act={tmp_path / 'act'}"]
+    with pytest.raises(SystemExit) as exit_info:
+        eval_cli.main([*flags, "--output", str(tmp_path / "eval"), *EVAL_ARGS])
+    error = capsys.readouterr().err.strip().splitlines()[-1]
+    assert exit_info.value.code == 2 and message in error, error
