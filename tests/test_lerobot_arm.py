@@ -135,12 +135,20 @@ def test_an_act_checkpoint_drives_as_an_arm_in_caril_eval(work):
         (["caril={act}"], "'caril' is already an arm of caril-eval"),
         (["act={act}", "act={act}"], "give one --policy act=TRAIN_DIR per training run (1"),
         (["act={work}"], "no checkpoints under"),
-        (["act={raw}"], "no checkpoints under"),
+        (["act={raw}"], "--policy act={raw}: no checkpoints under"),
+        (["act={broken}"], "--policy act={broken}: not a LeRobot policy checkpoint ("),
     ],
 )
-def test_a_bad_policy_value_is_refused_in_one_line_before_any_work(work, policy, message, capsys):
-    flags = [arg for item in policy for arg in ("--policy", item.format(act=work / "act", work=work, raw=work / "raw"))]
-    output = work / "refused"
+def test_a_bad_policy_value_is_refused_in_one_line_before_any_work(work, tmp_path, policy, message, capsys):
+    broken = tmp_path / "broken"
+    (broken / "checkpoints" / "000001" / "pretrained_model").mkdir(parents=True)
+    (broken / "checkpoints" / "000001" / "pretrained_model" / "config.json").write_text(
+        '{"type": "act", "chunk_size": "x"}'
+    )
+    paths = {"act": work / "act", "work": work, "raw": work / "raw", "broken": broken}
+    flags = [arg for item in policy for arg in ("--policy", item.format(**paths))]
+    message = message.format(**paths)
+    output = tmp_path / "refused"
     with pytest.raises(SystemExit) as exit_info:
         eval_cli.main(["--train-dir", str(work / "caril"), *flags, "--output", str(output), *EVAL_ARGS])
     error = capsys.readouterr().err.strip().splitlines()[-1]

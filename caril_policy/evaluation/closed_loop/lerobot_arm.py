@@ -64,11 +64,15 @@ def policy_runs(policies: dict[str, list[Path]], runs: list[str]) -> dict[str, d
             )
         checkpoints[name] = {}
         for run, directory in zip(runs, directories, strict=True):
-            (path,) = train_dir_checkpoints(directory, "last").values()
+            try:
+                (path,) = train_dir_checkpoints(directory, "last").values()
+            except UsageError as error:
+                raise UsageError(f"{FLAG} {name}={directory}: {error}") from None
             try:
                 PreTrainedConfig.from_pretrained(path)
-            except Exception as error:  # LeRobot's config loader raises many kinds
-                raise UsageError(f"{FLAG} {name}={directory}: not a LeRobot policy checkpoint ({error})") from None
+            except Exception as error:  # LeRobot's config loader raises many kinds, some over several lines
+                last = (str(error).strip().splitlines() or [type(error).__name__])[-1]
+                raise UsageError(f"{FLAG} {name}={directory}: not a LeRobot policy checkpoint ({last})") from None
             checkpoints[name][run] = path
     return checkpoints
 
