@@ -55,7 +55,7 @@ def work(tmp_path_factory) -> Path:
 def test_lerobot_train_trains_act_on_a_prepared_caril_dataset_with_the_preset(work):
     checkpoint = work / "act" / "checkpoints" / "000002" / "pretrained_model"
     config = json.loads((checkpoint / "config.json").read_text())
-    assert config["type"] == "act" and (config["chunk_size"], config["n_action_steps"]) == (10, 5)
+    assert config["type"] == "act" and (config["chunk_size"], config["n_action_steps"]) == (10, 1)
     assert set(config["input_features"]) == {FRONT} and config["output_features"]["action"]["shape"] == [1]
     losses = [float(line.split("l1_loss:")[1].split()[0]) for line in (work / "act_train.log").read_text().splitlines()
               if "l1_loss:" in line]  # fmt: skip
@@ -87,8 +87,9 @@ def test_act_gets_its_1d_action_chunk_and_runs_without_a_state(work):
 
 def test_the_arm_keeps_one_action_queue_per_trial_as_select_action_does(work):
     """Three trials; the second ends after 3 steps: each trial's actions are those of select_action driving it
-    alone (the same refills every n_action_steps), whatever rows the others take."""
+    alone (the same refills every n_action_steps, 5 here), whatever rows the others take."""
     loaded = load_lerobot_policy(str(work / "act" / "checkpoints" / "last" / "pretrained_model"), World())
+    loaded.policy.config.n_action_steps = 5  # the preset's 1 would make every step a refill
     images = torch.rand(8, 3, 3, 64, 64, generator=torch.Generator().manual_seed(0))  # step x trial x image
     arm = LerobotArm(loaded, DIAGNOSTICS)
     arm.begin([0, 1, 2])
