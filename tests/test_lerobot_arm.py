@@ -113,7 +113,7 @@ def test_the_arm_keeps_one_action_queue_per_trial_as_select_action_does(work):
 def test_an_act_checkpoint_drives_as_an_arm_in_caril_eval(work):
     output = work / "eval"
     args = ["--train-dir", str(work / "caril"), "--policy", f"act={work / 'act'}", "--arms", "caril,regression"]
-    assert eval_cli.main([*args, "--output", str(output), *EVAL_ARGS]) == 0
+    assert eval_cli.main([*args, "--output", str(output), "--workers", "2", *EVAL_ARGS]) == 0  # spawned workers
     results = json.loads((output / "results.json").read_text())
     assert list(results["arms"]) == ["caril", "regression", "act"]
     nominal = results["conditions"]["nominal"]

@@ -134,6 +134,7 @@ class LerobotArm:
     diagnostic in ``diagnostics`` but ``policy_action`` and ``expert_driving`` is NaN."""
 
     def __init__(self, loaded: LoadedLerobotPolicy, diagnostics: tuple[str, ...]):
+        install_act_for_driving_datasets()  # also in a spawned evaluation worker, which unpickled the policy
         self.loaded, self.diagnostics = loaded, diagnostics
         self.action_steps = getattr(loaded.policy.config, "n_action_steps", 1)
         self.queues: list[deque] = []
