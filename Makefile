@@ -26,6 +26,11 @@ DAGGER_ROADS ?= 8
 DAGGER_STEPS ?= 300
 RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
 # With DEMO_REGRESSION_ONLY=1: a second training configuration (classification loss weight 0) per seed.
+# With ACT_STEPS > 0: LeRobot's ACT (configs/train_act.json) trained per seed for ACT_STEPS steps, the arm "act";
+# its training seconds go to timing.json as "train_act" (inside "train").
+ACT_STEPS ?= 0
+EXPERIMENT_ACT_STEPS ?= 300
+ACT_EVAL = $(if $(filter-out 0,$(ACT_STEPS)),$(foreach run,$(RUN_SEEDS),--policy act=$(DEMO_DIR)/train_act/seed_$(run)))
 REGRESSION_ONLY_EVAL = $(if $(filter 1,$(DEMO_REGRESSION_ONLY)),$(foreach run,$(RUN_SEEDS),--regression-only-dir \
 	$(DEMO_DIR)/train_regression_only/seed_$(run)))
 
@@ -72,7 +77,7 @@ demo: $(STAMP)
 	&& t1=$$(date +%s) \
 	&& $(BIN)/caril-prepare --input $(DEMO_DIR)/raw --output $(DEMO_DIR)/prepared --train-towns '' --split-towns train \
 		--overwrite \
-	&& t2=$$(date +%s) && rm -rf $(DEMO_DIR)/train $(DEMO_DIR)/train_regression_only \
+	&& t2=$$(date +%s) && act=0 && rm -rf $(DEMO_DIR)/train $(DEMO_DIR)/train_regression_only $(DEMO_DIR)/train_act \
 	&& for run in $(RUN_SEEDS); do \
 		$(BIN)/lerobot-train --config_path=configs/train_quickstart.json --dataset.root=$(DEMO_DIR)/prepared/train \
 			--output_dir=$(DEMO_DIR)/train/seed_$$run --steps=$(DEMO_STEPS) --seed=$$run || exit 1; \
@@ -81,17 +86,22 @@ demo: $(STAMP)
 				--dataset.root=$(DEMO_DIR)/prepared/train --policy.classification_loss_weight=0 \
 				--output_dir=$(DEMO_DIR)/train_regression_only/seed_$$run --steps=$(DEMO_STEPS) --seed=$$run || exit 1; \
 		fi; \
+		if [ "$(ACT_STEPS)" != 0 ]; then \
+			a0=$$(date +%s); OMP_NUM_THREADS=1 $(BIN)/lerobot-train --config_path=configs/train_act.json \
+				--dataset.root=$(DEMO_DIR)/prepared/train --output_dir=$(DEMO_DIR)/train_act/seed_$$run \
+				--steps=$(ACT_STEPS) --seed=$$run || exit 1; act=$$((act + $$(date +%s) - a0)); \
+		fi; \
 	done \
 	&& t3=$$(date +%s) \
 	&& $(BIN)/caril-eval $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run)) \
 		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
-		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) \
+		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) $(ACT_EVAL) \
 		--conditions $(DEMO_CONDITIONS) --scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) \
 		--n-points $(DEMO_POINTS) \
 		--workers $(DEMO_WORKERS) --output $(DEMO_DIR)/eval --overwrite $(DEMO_EXECUTOR) \
 	&& t4=$$(date +%s) \
-	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "evaluate": %s, "total": %s}\n' \
-		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$((t4-t3)) $$((t4-t0)) \
+	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "train_act": %s, "evaluate": %s, "total": %s}\n' \
+		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$act $$((t4-t3)) $$((t4-t0)) \
 		> $(DEMO_DIR)/timing.json
 	@echo "report:  $(DEMO_DIR)/eval/report.md"
 	@echo "results: $(DEMO_DIR)/eval/results.json"
@@ -111,7 +121,7 @@ EXPERIMENT_CONDITIONS ?= curvature,lane_width,disturbance,lighting,blur,noise,oc
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=50 \
 		DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) \
-		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),regression_only \
+		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.05,0.2"
 

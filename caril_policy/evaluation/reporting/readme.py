@@ -55,6 +55,8 @@ def _timing(timing: dict | None) -> str:
     if not timing:
         return ""
     stages = ", ".join(f"{stage} {_minutes(timing[stage])}" for stage in ("collect", "prepare", "train", "evaluate"))
+    if timing.get("train_act"):
+        stages += f"; of the training, LeRobot's ACT {_minutes(timing['train_act'])}"
     install = (
         f", after its install step of {_minutes(timing['install'])} (seconds when `.venv` is already built)"
         if timing.get("install")
