@@ -14,7 +14,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from caril_policy.backbones import BACKBONES, IMAGENET, PAPER_FROZEN_UNITS, check_weights
 from caril_policy.cli_support import BrokenFileError, ConfigError
-from caril_policy.correction import CORRECTION_MODES
+from caril_policy.correction import CORRECTION_MODES, CORRECTION_RULES, CorrectionRule
 from caril_policy.scheduler import ExponentialDecaySchedulerConfig
 
 FRONT_CAMERA = f"{OBS_IMAGES}.front"  # the camera chosen among several when image_key is unset
@@ -73,6 +73,14 @@ class CarilConfig(PreTrainedConfig):
             ``None`` uses torch's global generator.
         correction_temperature: The classifier's probabilities are ``softmax(logits / T)`` [1.0, the paper];
             ``caril-calibrate`` fits T on a validation set (temperature scaling) and writes it here.
+        correction_rule: How the heads are joined (:data:`~caril_policy.correction.CORRECTION_RULES`):
+            ``"algorithm1"`` [the paper: the four cases above], ``"disagreement"`` (the class expectation where
+            ``|regression - class centre| > correction_disagreement_threshold``), ``"blend"`` (weighted by max p)
+            or ``"learned_gate"`` (a logistic gate with ``correction_gate``). ``caril-calibrate --rule`` fits the
+            threshold or the gate on validation frames and writes rule and parameters here.
+        correction_disagreement_threshold: The disagreement rule's threshold, model units [None: needed by it].
+        correction_gate: The learned gate's intercept and coefficients of (max p, entropy, disagreement)
+            [None: needed by it].
 
     Optimizer preset (used by lerobot-train unless ``--use_policy_training_preset=false``): Adam with
     ``lr = optimizer_lr * optimizer_lr_decay_rate ** (step / optimizer_lr_decay_steps)``
@@ -117,6 +125,9 @@ class CarilConfig(PreTrainedConfig):
     correction_mode: str = "sampled"
     correction_seed: int | None = 0
     correction_temperature: float = 1.0
+    correction_rule: str = "algorithm1"
+    correction_disagreement_threshold: float | None = None
+    correction_gate: list[float] | None = None
 
     optimizer_lr: float = 1e-5
     optimizer_lr_decay_rate: float = 0.96
@@ -153,6 +164,13 @@ class CarilConfig(PreTrainedConfig):
                 raise _bad(name, f"must be in (0, 1], got {getattr(self, name)}")
         if self.correction_mode not in CORRECTION_MODES:
             raise _bad("correction_mode", f"is {self.correction_mode!r}; choose one of {', '.join(CORRECTION_MODES)}")
+        if self.correction_rule not in CORRECTION_RULES:
+            raise _bad("correction_rule", f"is {self.correction_rule!r}; choose one of {', '.join(CORRECTION_RULES)}")
+        try:
+            self.rule()
+        except ValueError as error:
+            flag = "correction_gate" if self.correction_rule == "learned_gate" else "correction_disagreement_threshold"
+            raise _bad(flag, f"is unusable with --policy.correction_rule={self.correction_rule}: {error}") from None
         if not 0.0 < self.correction_temperature < float("inf"):
             raise _bad("correction_temperature", f"must be a positive number, got {self.correction_temperature}")
         if self.correction_samples < 1:
@@ -203,6 +221,13 @@ class CarilConfig(PreTrainedConfig):
                 "class, or with LeRobot's make_policy"
             )
         return config
+
+    def rule(self) -> CorrectionRule:
+        """The correction rule ``select_action`` applies, with its parameters."""
+        gate = None if self.correction_gate is None else tuple(float(value) for value in self.correction_gate)
+        if gate is not None and not all(math.isfinite(value) for value in gate):
+            raise ValueError(f"the gate's values must be finite numbers, got {list(gate)}")
+        return CorrectionRule(self.correction_rule, self.correction_disagreement_threshold, gate)
 
     @property
     def image_feature_key(self) -> str:

@@ -16,10 +16,26 @@ Cases, checked in this order for each batch element:
 
 Confidence is ``max(probs)`` with ties going to the lowest class index, entropy is
 ``-sum(p * log(p + 1e-8))``.
+
+Beyond Algorithm 1, :data:`CORRECTION_RULES` names the other ways to join the two heads (``rule`` of
+:func:`correct`, the policy's ``correction_rule``), each a pure batched function of the same tensors:
+
+* ``"algorithm1"``: the four cases above (the paper; the default).
+* ``"disagreement"`` (:func:`disagreement_gate`): the class expectation (``probs @ bin centres``) where the
+  disagreement ``|regression - centre of the most probable bin|`` exceeds ``threshold``, else the regression.
+* ``"blend"`` (:func:`confidence_blend`): ``max p * class expectation + (1 - max p) * regression``; with a
+  fitted temperature (``correction_temperature``) the weight is the calibrated confidence.
+* ``"learned_gate"`` (:func:`learned_gate`): the class expectation where a logistic model of
+  (max p, entropy, disagreement) says the class head is the closer one (``gate``: intercept and the three
+  coefficients, fitted on validation frames by :func:`caril_policy.correction_fit.fit_gate`), else the
+  regression.
+
+Every rule returns a :class:`CorrectionResult` whose diagnostics (confidence, entropy, Algorithm 1's case,
+bins) are Algorithm 1's, so the per-step logs of every rule say which case each step was in.
 """
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -29,6 +45,9 @@ from caril_policy.steering import bin_centers, steering_to_bin
 
 CorrectionMode = Literal["sampled", "expected"]
 CORRECTION_MODES: tuple[str, ...] = ("sampled", "expected")
+ALGORITHM1 = "algorithm1"
+CORRECTION_RULES: tuple[str, ...] = (ALGORITHM1, "disagreement", "blend", "learned_gate")
+GATE_FEATURES = ("confidence", "entropy", "disagreement")  # the learned gate's inputs, in its coefficients' order
 ENTROPY_EPS = 1e-8
 
 
@@ -92,6 +111,82 @@ def correct_steering(
         torch.where(uncertain, regression, jittered),
     )
     return CorrectionResult(steering, case, confidence, entropy, regression_bin, class_bin)
+
+
+@dataclass(frozen=True)
+class CorrectionRule:
+    """How the two heads are joined: a rule of :data:`CORRECTION_RULES` and its parameters (``threshold``:
+    the disagreement gate's, model units; ``gate``: the learned gate's intercept and coefficients of
+    :data:`GATE_FEATURES`)."""
+
+    name: str = ALGORITHM1
+    threshold: float | None = None
+    gate: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.name not in CORRECTION_RULES:
+            raise ValueError(f"unknown correction rule {self.name!r}; choose one of {', '.join(CORRECTION_RULES)}")
+        if self.name == "disagreement" and not (self.threshold is not None and self.threshold >= 0):
+            raise ValueError(f"the disagreement rule needs a threshold >= 0 (model units), got {self.threshold}")
+        if self.name == "learned_gate" and (self.gate is None or len(self.gate) != len(GATE_FEATURES) + 1):
+            raise ValueError(
+                f"the learned_gate rule needs {len(GATE_FEATURES) + 1} gate values (intercept, then "
+                f"{', '.join(GATE_FEATURES)}), got {self.gate}: fit them on validation frames (caril-calibrate)"
+            )
+
+
+def class_expectation(probs: Tensor, edges: Tensor) -> Tensor:
+    """The classification head's steering estimate: the expected bin centre ``probs @ centres`` (B,)."""
+    return probs @ bin_centers(edges)
+
+
+def disagreement(regression: Tensor, class_bin: Tensor, edges: Tensor) -> Tensor:
+    """``|regression - centre of the most probable bin|`` (B,), model units."""
+    return (regression - bin_centers(edges)[class_bin]).abs()
+
+
+def disagreement_gate(regression: Tensor, probs: Tensor, edges: Tensor, threshold: float) -> Tensor:
+    """The class expectation where the disagreement exceeds ``threshold``, else the regression."""
+    gap = disagreement(regression, probs.argmax(dim=1), edges)
+    return torch.where(gap > threshold, class_expectation(probs, edges), regression)
+
+
+def confidence_blend(regression: Tensor, probs: Tensor, edges: Tensor) -> Tensor:
+    """``max p * class expectation + (1 - max p) * regression``."""
+    return torch.lerp(regression, class_expectation(probs, edges), probs.max(dim=1).values)
+
+
+def gate_features(regression: Tensor, probs: Tensor, edges: Tensor) -> Tensor:
+    """(B, 3) inputs of the learned gate, :data:`GATE_FEATURES`: max p, entropy, disagreement."""
+    confidence, class_bin = probs.max(dim=1)
+    entropy = -torch.xlogy(probs, probs + ENTROPY_EPS).sum(dim=1)
+    return torch.stack([confidence, entropy, disagreement(regression, class_bin, edges)], dim=1)
+
+
+def learned_gate(regression: Tensor, probs: Tensor, edges: Tensor, gate: Sequence[float]) -> Tensor:
+    """The class expectation where ``intercept + features @ coefficients > 0`` (the logistic model's
+    probability that the class head is closer exceeds 1/2), else the regression."""
+    weights = torch.as_tensor(gate, dtype=regression.dtype, device=regression.device)
+    logit = weights[0] + gate_features(regression, probs, edges) @ weights[1:]
+    return torch.where(logit > 0, class_expectation(probs, edges), regression)
+
+
+def correct(
+    regression: Tensor, probs: Tensor, edges: Tensor, rule: CorrectionRule = CorrectionRule(), **algorithm1
+) -> CorrectionResult:
+    """The steering of ``rule`` with Algorithm 1's diagnostics (``algorithm1``: :func:`correct_steering`'s
+    keyword arguments; Algorithm 1 runs for every rule, its draws included, so the random stream does not
+    depend on the rule)."""
+    result = correct_steering(regression, probs, edges, **algorithm1)
+    if rule.name == ALGORITHM1:
+        return result
+    if rule.name == "disagreement":
+        steering = disagreement_gate(regression, probs, edges, rule.threshold)
+    elif rule.name == "blend":
+        steering = confidence_blend(regression, probs, edges)
+    else:
+        steering = learned_gate(regression, probs, edges, rule.gate)
+    return replace(result, steering=steering)
 
 
 def _draws(regression: Tensor, n_samples: int, generator) -> tuple[Tensor, Tensor]:

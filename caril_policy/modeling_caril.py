@@ -1,8 +1,9 @@
 """CarilPolicy: the LeRobot-facing policy around :class:`CarilNet`, the dual-head steering network.
 
 ``select_action`` returns (B, action_dim) in the dataset's action units: the steering (the whole action, or
-the ``config.steering_action`` dimension of a multi-dimensional one) corrected by Algorithm 1 when
-``config.correction_enabled``, the other dimensions as their own head regresses them. After each call,
+the ``config.steering_action`` dimension of a multi-dimensional one) corrected by ``config.correction_rule``
+(Algorithm 1 by default) when ``config.correction_enabled``, the other dimensions as their own head regresses
+them. After each call,
 ``policy.last_step`` (a :class:`CarilStep`) holds that step's raw regression, class probabilities and the
 :class:`~caril_policy.correction.CorrectionResult` (confidence, entropy, case, bins, corrected value), so
 evaluation loops and live displays read the very numbers the action was decided with.
@@ -25,7 +26,7 @@ from caril_policy.backbones import build_encoder
 from caril_policy.caril_metadata import check_not_a_stripped_caril_dataset, read_dataset_record
 from caril_policy.cli_support import BrokenFileError
 from caril_policy.configuration_caril import CarilConfig
-from caril_policy.correction import CorrectionResult, correct_steering
+from caril_policy.correction import CorrectionResult, CorrectionRule, correct
 from caril_policy.processor_caril import check_image
 from caril_policy.steering import (
     bin_edges,
@@ -192,14 +193,15 @@ class CarilPolicy(PreTrainedPolicy):
         mode: str | None = None,
         generators: list[torch.Generator] | None = None,
         temperature: float | None = None,
+        rule: CorrectionRule | None = None,
         **kwargs,
     ) -> Tensor:
         """The action (B, action_dim) in action units, the steering corrected; the step's diagnostics go to
         ``self.last_step``.
 
-        ``correction``, ``mode`` and ``temperature`` override ``config.correction_enabled`` /
-        ``_mode`` / ``_temperature`` for this call (an evaluator's arm chooses how the policy acts
-        without touching its config);
+        ``correction``, ``mode``, ``temperature`` and ``rule`` override ``config.correction_enabled`` /
+        ``_mode`` / ``_temperature`` / :meth:`~caril_policy.configuration_caril.CarilConfig.rule` for this call
+        (an evaluator's arm chooses how the policy acts without touching its config);
         ``generators`` (one per batch row) replace the policy's own correction generator, so each row
         draws from a stream of its own. The steering is bounded to what the policy was trained on (model units
         [-1, 1], i.e. +-1/steering_scale action units). Raises ``ValueError`` naming the image feature for images
@@ -213,10 +215,11 @@ class CarilPolicy(PreTrainedPolicy):
         encoded = self.model.encoder(images)
         regression, logits, others = self.model.heads(encoded, self._state(batch))
         probs = (logits / (self.config.correction_temperature if temperature is None else temperature)).softmax(dim=1)
-        result = correct_steering(
+        result = correct(
             regression,
             probs,
             self.bin_edges,
+            self.config.rule() if rule is None else rule,
             tau=self.config.correction_tau,
             low_confidence=self.config.correction_low_confidence,
             entropy_threshold=self.config.correction_entropy_threshold,

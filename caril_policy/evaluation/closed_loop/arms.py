@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from lerobot.policies.factory import make_pre_post_processors
 
-from caril_policy.correction import correct_steering
+from caril_policy.correction import CorrectionRule, class_expectation, correct_steering
+from caril_policy.correction_fit import fit_disagreement_threshold, fit_gate
 from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-exported)
     ALIASES,
     DEFAULT_ARMS,
@@ -111,9 +112,12 @@ def _generators(seeds: list[int], device, word: int | None = None) -> list[torch
 
 class CarilArm:
     """The CARIL network through ``select_action``: the correction on (``"sampled"`` / ``"expected"``,
-    at a given temperature) or off; ``steer="class_expectation"`` steers with the classification head's
-    expected bin centre instead. Logs CARIL's scores and, with ``monitor_mc``, the MC-dropout std as a
-    monitor (a second encoder pass; masks from a stream of its own, so it never changes the action)."""
+    at a given temperature, with a correction ``rule``: the policy's own when ``None``) or off;
+    ``steer="class_expectation"`` steers with the classification head's expected bin centre instead, and
+    ``steer="oracle_gate"`` with whichever head is closer to the expert's steering at that state (an upper
+    bound: no deployed policy knows the expert's action). Logs CARIL's scores and, with ``monitor_mc``, the
+    MC-dropout std as a monitor (a second encoder pass; masks from a stream of its own, so it never changes
+    the action)."""
 
     def __init__(
         self,
@@ -124,8 +128,10 @@ class CarilArm:
         steer: str = "policy",
         mc_passes: int = MC_PASSES,
         monitor_mc: bool = False,
+        rule: CorrectionRule | None = None,
     ):
         self.loaded, self.correction, self.mode, self.temperature = loaded, correction, mode, temperature
+        self.rule = rule
         self.steer, self.mc_passes, self.monitor_mc = steer, mc_passes, monitor_mc
         self.generators: list[torch.Generator] = []
         self.mc_generators: list[torch.Generator] = []
@@ -146,11 +152,14 @@ class CarilArm:
             correction=self.correction,
             mode=self.mode,
             temperature=self.temperature,
+            rule=self.rule,
             generators=[self.generators[r] for r in rows] + pad,
         )
         step = policy.last_step
         if self.steer == "class_expectation":
-            raw = to_action_units(step.probs @ bin_centers(policy.bin_edges), scale).unsqueeze(1)
+            raw = to_action_units(class_expectation(step.probs, policy.bin_edges), scale).unsqueeze(1)
+        elif self.steer == "oracle_gate":
+            raw = _closer_to_expert(step, policy, expert).unsqueeze(1)
         action = self.loaded.postprocessor(raw).numpy()
         scores = single_pass_scores(step.regression, step.correction, policy.bin_edges)
         diagnostics = _diagnostics(step.regression, step.probs, step.correction, raw[:, 0], policy)
@@ -160,6 +169,15 @@ class CarilArm:
             passes, _ = mc_dropout(policy.model, batch[policy.image_key], self.mc_passes, generators, step.encoded)
             diagnostics["mc_std"] = passes.std(dim=0, correction=0)
         return action, _numpy(diagnostics) | {"policy_action": action[:, 0]}
+
+
+def _closer_to_expert(step, policy: CarilPolicy, expert: np.ndarray) -> torch.Tensor:
+    """Per row, the head (bounded regression or class expectation, action units) closer to ``expert``."""
+    scale = policy.config.steering_scale
+    regression = to_action_units(step.regression.clamp(-1.0, 1.0), scale)
+    classes = to_action_units(class_expectation(step.probs, policy.bin_edges), scale)
+    target = torch.as_tensor(expert, dtype=regression.dtype, device=regression.device)
+    return torch.where((regression - target).abs() <= (classes - target).abs(), regression, classes)
 
 
 class McDropoutArm:
@@ -272,6 +290,17 @@ def _needs_temperature(context: ArmContext) -> float:
     return context.temperature
 
 
+def _fitted_rule(context: ArmContext, name: str) -> CorrectionRule:
+    """The rule ``name`` with its parameter fitted on this run's validation frames (at the policy's temperature)."""
+    if context.validation is None:
+        raise ValueError(f"the {name} correction rule is fitted on validation frames (pass --val-dataset)")
+    policy = context.loaded.policy
+    edges, temperature = policy.bin_edges, policy.config.correction_temperature
+    if name == "disagreement":
+        return CorrectionRule(name, threshold=fit_disagreement_threshold(context.validation, edges, temperature))
+    return CorrectionRule(name, gate=fit_gate(context.validation, edges, temperature))
+
+
 ARMS: dict[str, ArmSpec] = {
     spec.name: spec
     for spec in (
@@ -300,6 +329,31 @@ ARMS: dict[str, ArmSpec] = {
             "classification_only",
             "steering from the classification head alone: the expected bin centre",
             lambda c: CarilArm(c.loaded, correction=False, steer="class_expectation", mc_passes=c.mc_passes),
+        ),
+        ArmSpec(
+            "caril_disagreement",
+            "the class expectation where |regression - class centre| exceeds a threshold fitted on the validation "
+            "frames, else the regression",
+            lambda c: CarilArm(c.loaded, True, rule=_fitted_rule(c, "disagreement"), mc_passes=c.mc_passes),
+            needs="validation",
+        ),
+        ArmSpec(
+            "caril_blend",
+            "max p x the class expectation + (1 - max p) x the regression (a confidence-weighted blend)",
+            lambda c: CarilArm(c.loaded, True, rule=CorrectionRule("blend"), mc_passes=c.mc_passes),
+        ),
+        ArmSpec(
+            "caril_learned_gate",
+            "the head a logistic gate on (max p, entropy, disagreement), fitted on the validation frames, "
+            "expects closer to the label",
+            lambda c: CarilArm(c.loaded, True, rule=_fitted_rule(c, "learned_gate"), mc_passes=c.mc_passes),
+            needs="validation",
+        ),
+        ArmSpec(
+            "oracle_gate",
+            "the head closer to the expert's steering at each state: the upper bound of a per-step choice "
+            "(needs the expert: evaluation only)",
+            lambda c: CarilArm(c.loaded, correction=False, steer="oracle_gate", mc_passes=c.mc_passes),
         ),
         ArmSpec(
             "mc_dropout",

@@ -1,7 +1,9 @@
 """Stage 3 of caril-eval, arm contexts: what each run's arms are built from (its checkpoint, every run's,
-the fitted temperature, the regression-only baseline, the validation scores for hand-over thresholds)."""
+the fitted temperature, the regression-only baseline, the validation frames for hand-over thresholds and the
+correction rules' fits). Every arm fitted on the validation frames is built once here, so a fit the frames
+cannot give (one class, too few frames) is refused before any trial is driven."""
 
-from caril_policy.evaluation.closed_loop.arms import ArmContext
+from caril_policy.evaluation.closed_loop.arms import ArmContext, arm_spec
 from caril_policy.evaluation.offline.uncertainty_quality import ensemble_frames
 from caril_policy.evaluation.state import Evaluation
 
@@ -29,3 +31,7 @@ def build_contexts(evaluation: Evaluation) -> None:
             )
             for run, policy in loaded.items()
         }
+        for context in checkpoint.contexts.values():
+            for spec in map(arm_spec, plan.protocol.arms):
+                if spec.needs == "validation":
+                    spec.build(context)

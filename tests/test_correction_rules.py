@@ -1,0 +1,212 @@
+"""The correction rules beyond Algorithm 1: their pure functions, their fits on validation frames, the policy
+setting that carries them in a checkpoint, and one rule's way from one ARMS entry to results and report."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from caril_policy import CarilConfig, CarilPolicy
+from caril_policy.cli_support import ConfigError
+from caril_policy.correction import (
+    CORRECTION_RULES,
+    CorrectionRule,
+    class_expectation,
+    confidence_blend,
+    correct,
+    correct_steering,
+    disagreement_gate,
+    learned_gate,
+)
+from caril_policy.correction_fit import MIN_FRAMES, fit_disagreement_threshold, fit_gate
+from caril_policy.evaluation import cli as eval_cli
+from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES
+from caril_policy.evaluation.closed_loop.arms import ARMS, ArmContext, LoadedPolicy
+from caril_policy.evaluation.closed_loop.rollout import run_trials
+from caril_policy.sim import World, draw_scenarios
+from caril_policy.steering import bin_centers, bin_edges
+from tests.synthetic import pilotnet_policy
+
+EDGES = bin_edges(11)
+CENTRES = bin_centers(EDGES)
+NEW_ARMS = ("caril_disagreement", "caril_blend", "caril_learned_gate", "oracle_gate")
+
+
+def _probs(peaks: list[int], sure: float = 0.8) -> torch.Tensor:
+    probs = torch.full((len(peaks), 11), (1 - sure) / 10)
+    probs[torch.arange(len(peaks)), torch.tensor(peaks)] = sure
+    return probs
+
+
+def test_disagreement_gate_takes_the_class_expectation_only_above_its_threshold():
+    probs = _probs([5, 10])  # class centres 0 and 0.909
+    regression = torch.tensor([0.05, 0.0])  # disagreements 0.05 and 0.909
+    steered = disagreement_gate(regression, probs, EDGES, threshold=0.1)
+    assert steered[0] == regression[0]
+    assert steered[1] == pytest.approx(float(class_expectation(probs, EDGES)[1]))
+    assert torch.equal(disagreement_gate(regression, probs, EDGES, threshold=2.0), regression)
+
+
+def test_blend_weights_the_class_expectation_by_max_p():
+    probs, regression = _probs([10, 0], sure=0.7), torch.tensor([0.0, 0.4])
+    expected = 0.7 * class_expectation(probs, EDGES) + 0.3 * regression
+    assert torch.allclose(confidence_blend(regression, probs, EDGES), expected)
+
+
+def test_learned_gate_picks_the_class_head_where_its_logit_is_positive():
+    probs, regression = _probs([10, 10]), torch.tensor([0.9, 0.0])  # disagreements ~0 and 0.909
+    gate = (-0.5, 0.0, 0.0, 1.0)  # class head when disagreement > 0.5
+    steered = learned_gate(regression, probs, EDGES, gate)
+    assert steered[0] == regression[0] and steered[1] == pytest.approx(float(class_expectation(probs, EDGES)[1]))
+
+
+def test_every_rule_keeps_algorithm_1s_diagnostics_and_the_default_is_algorithm_1():
+    probs, regression = _probs([5, 10, 2], sure=0.95), torch.tensor([0.0, -0.3, 0.5])
+    paper = correct_steering(regression, probs, EDGES, mode="expected")
+    assert torch.equal(correct(regression, probs, EDGES, mode="expected").steering, paper.steering)
+    rules = [
+        CorrectionRule("disagreement", threshold=0.1),
+        CorrectionRule("blend"),
+        CorrectionRule("learned_gate", gate=(0.0, 1.0, 0.0, 0.0)),
+    ]
+    for rule in rules:
+        result = correct(regression, probs, EDGES, rule, mode="expected")
+        assert torch.equal(result.case, paper.case) and torch.equal(result.confidence, paper.confidence)
+    assert set(CORRECTION_RULES) == {"algorithm1", *(r.name for r in rules)}
+    with pytest.raises(ValueError, match="threshold"):
+        CorrectionRule("disagreement")
+    with pytest.raises(ValueError, match="4 gate values"):
+        CorrectionRule("learned_gate", gate=(1.0,))
+
+
+def _frames(n: int, class_better: np.ndarray) -> dict:
+    """Validation frames: where ``class_better`` the regression is 0.5 off and the classifier sure of the
+    label's bin; elsewhere the regression is 0.01 off and the classifier, less sure, agrees with it."""
+    rng = np.random.default_rng(0)
+    target = rng.uniform(-0.8, 0.8, n)
+    regression = np.where(class_better, target + 0.5, target + 0.01)
+    to_bin = lambda values: np.clip(np.floor((values + 1) / (2 / 11)).astype(int), 0, 10)  # noqa: E731
+    logits = np.full((n, 11), -2.0)
+    logits[np.arange(n), np.where(class_better, to_bin(target), to_bin(regression))] = np.where(class_better, 3.0, 1.0)
+    return {"regression": regression, "target": target, "logits": logits}
+
+
+def _error(steered: torch.Tensor, frames: dict) -> float:
+    return float((steered - torch.as_tensor(frames["target"])).abs().mean())
+
+
+def test_the_fits_pick_the_better_head_on_validation_frames():
+    frames = _frames(200, np.arange(200) % 2 == 0)
+    regression = torch.as_tensor(frames["regression"])
+    probs, edges = torch.as_tensor(frames["logits"]).softmax(dim=1), EDGES.double()
+    alone = _error(regression, frames)
+    threshold = fit_disagreement_threshold(frames, EDGES)
+    assert _error(disagreement_gate(regression, probs, edges, threshold), frames) < alone / 2
+    gate = fit_gate(frames, EDGES)
+    assert len(gate) == 4 and _error(learned_gate(regression, probs, edges, gate), frames) < alone / 2
+
+
+def test_the_gate_fit_refuses_one_class_and_too_few_frames():
+    with pytest.raises(ValueError, match="one class"):
+        fit_gate(_frames(100, np.ones(100, dtype=bool)), EDGES)
+    with pytest.raises(ValueError, match=f"at least {MIN_FRAMES} validation frames"):
+        fit_gate(_frames(MIN_FRAMES - 1, np.arange(MIN_FRAMES - 1) % 2 == 0), EDGES)
+    with pytest.raises(ValueError, match=f"at least {MIN_FRAMES}"):
+        fit_disagreement_threshold(_frames(10, np.ones(10, dtype=bool)), EDGES)
+
+
+def test_a_checkpoint_saved_with_a_rule_reloads_with_it_and_select_action_applies_it(tmp_path):
+    torch.manual_seed(0)
+    policy, preprocessor, _ = pilotnet_policy()
+    policy.config.correction_rule, policy.config.correction_disagreement_threshold = "disagreement", 0.0
+    policy.save_pretrained(tmp_path / "model")
+    reloaded = CarilPolicy.from_pretrained(tmp_path / "model")
+    assert reloaded.config.rule() == CorrectionRule("disagreement", threshold=0.0)
+    images = preprocessor({"observation.images.front": torch.rand(3, 3, 64, 64)})
+    action = reloaded.select_action(images)
+    step = reloaded.last_step
+    expected = class_expectation(step.probs, reloaded.bin_edges)  # threshold 0: the class head everywhere it differs
+    gap = (step.regression - bin_centers(reloaded.bin_edges)[step.probs.argmax(1)]).abs()
+    assert torch.allclose(action[:, 0], torch.where(gap > 0, expected, step.regression).clamp(-1, 1))
+    paper = reloaded.select_action(images, rule=CorrectionRule())  # an arm's override, the config untouched
+    assert not torch.allclose(paper, action) and reloaded.config.correction_rule == "disagreement"
+
+
+def test_the_policy_setting_is_checked_and_names_its_flag():
+    common = {"backbone": "pilotnet", "pretrained_backbone_weights": None}
+    with pytest.raises(ConfigError, match=r"--policy\.correction_rule is 'vote'"):
+        CarilConfig(**common, correction_rule="vote")
+    with pytest.raises(ConfigError, match=r"--policy\.correction_gate"):
+        CarilConfig(**common, correction_rule="learned_gate")
+    with pytest.raises(ConfigError, match=r"--policy\.correction_disagreement_threshold"):
+        CarilConfig(**common, correction_rule="disagreement")
+    assert CarilConfig(**common).rule() == CorrectionRule("algorithm1")
+
+
+@pytest.fixture(scope="module")
+def sure_policy() -> LoadedPolicy:
+    """An untrained policy whose classifier is sure of the rightmost bin: the heads disagree everywhere."""
+    torch.manual_seed(0)
+    policy, preprocessor, postprocessor = pilotnet_policy()
+    with torch.no_grad():
+        policy.model.classification_head[-1].bias[10] = 30.0
+    return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
+
+
+def test_the_oracle_gate_steers_with_the_head_closer_to_the_expert(sure_policy):
+    scenarios = draw_scenarios("train", 2, base_seed=3)
+    (trial, _) = run_trials(
+        ARMS["oracle_gate"].build(ArmContext(sure_policy)), scenarios, World(image_size=(64, 64)), [1, 2]
+    )
+    steps = trial.steps
+    best = np.minimum(steps["regression_error"].abs(), steps["class_error"].abs())
+    bounded = steps["regression"].clip(-1, 1)  # scale 1: action units are model units
+    assert np.allclose(
+        steps["policy_action"],
+        np.where(best == steps["class_error"].abs(), steps["class_expectation"], bounded),
+        atol=1e-6,
+    )
+    assert np.allclose(steps["action_error"].abs(), best, atol=1e-5)
+
+
+def test_the_new_rules_are_arms_listed_for_the_command_line():
+    assert set(NEW_ARMS) <= set(ARMS) and tuple(ARMS) == ARM_NAMES
+    assert ARMS["caril_learned_gate"].needs == ARMS["caril_disagreement"].needs == "validation"
+    with pytest.raises(ValueError, match="pass --val-dataset"):
+        ARMS["caril_learned_gate"].build(ArmContext(pilotnet_loaded()))
+
+
+def pilotnet_loaded() -> LoadedPolicy:
+    policy, preprocessor, postprocessor = pilotnet_policy()
+    return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
+
+
+def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_dataset):
+    """caril-eval on a saved tiny checkpoint: every new arm is in results.json (arms, conditions, primary
+    comparisons) and in report.md."""
+    checkpoint = tmp_path / "pretrained_model"
+    torch.manual_seed(1)
+    policy, preprocessor, postprocessor = pilotnet_policy()
+    with torch.no_grad():
+        policy.model.classification_head[-1].bias[5] = 2.0  # near 0: closer to some labels than the regression
+    policy.config.steering_range_rad = 0.6
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(checkpoint)
+    arms = ("caril", "classification_only", *NEW_ARMS)
+    dataset = str(steering_dataset.root)
+    code = eval_cli.main(
+        [
+            *("--checkpoint", str(checkpoint), "--test-dataset", dataset, "--val-dataset", dataset),
+            *("--arms", ",".join(arms), "--conditions", "nominal", "--scenarios", "2", "--mc-passes", "2"),
+            *("--workers", "1", "--output", str(tmp_path / "eval")),
+        ]
+    )
+    assert code in (0, None)
+    results = json.loads((tmp_path / "eval" / "results.json").read_text())
+    report = (tmp_path / "eval" / "report.md").read_text()
+    for arm in NEW_ARMS:
+        assert arm in results["arms"] and arm in results["conditions"]["nominal"]["arms"] and arm in report
+    primary = {frozenset(key.split("__vs__")) for key in results["primary"]}
+    assert {frozenset((rule, other)) for rule in NEW_ARMS[:3] for other in ("caril", "classification_only")} <= primary
+    assert not any("oracle_gate" in pair for pair in primary)  # an upper bound, never tested
