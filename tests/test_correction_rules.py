@@ -24,6 +24,7 @@ from caril_policy.evaluation import cli as eval_cli
 from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES
 from caril_policy.evaluation.closed_loop.arms import ARMS, ArmContext, LoadedPolicy
 from caril_policy.evaluation.closed_loop.rollout import run_trials
+from caril_policy.evaluation.offline import calibrate
 from caril_policy.sim import World, draw_scenarios
 from caril_policy.steering import bin_centers, bin_edges
 from tests.synthetic import pilotnet_policy
@@ -133,6 +134,38 @@ def test_a_checkpoint_saved_with_a_rule_reloads_with_it_and_select_action_applie
     assert not torch.allclose(paper, action) and reloaded.config.correction_rule == "disagreement"
 
 
+def _save(policy, preprocessor, postprocessor, path):
+    policy.config.steering_range_rad = 0.6
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(path)
+    return path
+
+
+def _mild_policy():
+    """An untrained policy whose classifier leans to the centre bin: closer to some labels than the regression."""
+    torch.manual_seed(1)
+    policy, preprocessor, postprocessor = pilotnet_policy()
+    with torch.no_grad():
+        policy.model.classification_head[-1].bias[5] = 2.0
+    return policy, preprocessor, postprocessor
+
+
+def test_caril_calibrate_fits_a_rule_on_validation_frames_and_writes_it_into_the_checkpoint(tmp_path, steering_dataset):
+    checkpoint = _save(*_mild_policy(), tmp_path / "model")
+    args = ["--checkpoint", str(checkpoint), "--dataset", str(steering_dataset.root), "--rule", "learned_gate"]
+    assert calibrate.main([*args, "--write"]) == 0
+    config = CarilPolicy.from_pretrained(checkpoint).config
+    assert config.correction_rule == "learned_gate" and len(config.correction_gate) == 4
+    torch.manual_seed(0)
+    sure, *processors = pilotnet_policy()
+    with torch.no_grad():  # sure of the rightmost bin: on these frames the regression is always the closer head
+        sure.model.classification_head[-1].bias[10] = 30.0
+    sure_path = _save(sure, *processors, tmp_path / "sure")
+    before = (sure_path / "config.json").read_text()
+    assert calibrate.main(["--checkpoint", str(sure_path), *args[2:], "--write"]) == 1
+    assert (sure_path / "config.json").read_text() == before
+
+
 def test_the_policy_setting_is_checked_and_names_its_flag():
     common = {"backbone": "pilotnet", "pretrained_backbone_weights": None}
     with pytest.raises(ConfigError, match=r"--policy\.correction_rule is 'vote'"):
@@ -185,14 +218,7 @@ def pilotnet_loaded() -> LoadedPolicy:
 def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_dataset):
     """caril-eval on a saved tiny checkpoint: every new arm is in results.json (arms, conditions, primary
     comparisons) and in report.md."""
-    checkpoint = tmp_path / "pretrained_model"
-    torch.manual_seed(1)
-    policy, preprocessor, postprocessor = pilotnet_policy()
-    with torch.no_grad():
-        policy.model.classification_head[-1].bias[5] = 2.0  # near 0: closer to some labels than the regression
-    policy.config.steering_range_rad = 0.6
-    for part in (policy, preprocessor, postprocessor):
-        part.save_pretrained(checkpoint)
+    checkpoint = _save(*_mild_policy(), tmp_path / "pretrained_model")
     arms = ("caril", "classification_only", *NEW_ARMS)
     dataset = str(steering_dataset.root)
     code = eval_cli.main(

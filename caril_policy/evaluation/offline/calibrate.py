@@ -7,6 +7,12 @@ fits the temperature T that minimises the NLL of ``softmax(logits / T)`` on the 
 stores T as ``correction_temperature`` in the checkpoint's ``config.json``, which the correction then uses.
 A validation set of fewer than 50 frames or of one steering class is refused before any work, and a T at the
 search's bound (the frames do not determine it) is never written (exit code 1).
+
+    caril-calibrate --checkpoint ... --dataset data/val --rule learned_gate --write
+
+also fits that correction rule's parameter on the same frames, at the fitted temperature (the disagreement
+gate's threshold, the learned gate's coefficients; see :mod:`caril_policy.correction_fit`) and with ``--write``
+makes it the checkpoint's ``correction_rule``, so ``select_action`` (and ``lerobot-eval``) use it.
 """
 
 import argparse
@@ -25,6 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--write", action="store_true", help="store the fitted temperature in the checkpoint's config.json"
     )
+    parser.add_argument(
+        "--rule",
+        help="disagreement, blend or learned_gate: also fit this correction rule on the frames and (with --write) "
+        "make it the checkpoint's rule",
+    )
     parser.add_argument("--device", default="cpu", help="torch device")
     return parser
 
@@ -36,10 +47,14 @@ def main(argv: list[str] | None = None) -> int:
     from caril_policy.evaluation.offline import temperature as fitting
 
     try:
-        fitting.check_inputs(args.checkpoint, args.dataset)
+        fitting.check_inputs(args.checkpoint, args.dataset, args.rule)
     except UsageError as error:
         parser.error(str(error))
-    fitted = fitting.fit_checkpoint_temperature(args.checkpoint, args.dataset, args.device)
+    try:
+        fitted = fitting.fit_checkpoint_temperature(args.checkpoint, args.dataset, args.device, args.rule)
+    except ValueError as error:  # a rule the frames cannot fit (one class): nothing written
+        print(f"caril-calibrate: --rule {args.rule}: {error}; nothing written", file=sys.stderr)
+        return 1
     temperature, before, after = fitted["temperature"], fitted["before"], fitted["after"]
     print(
         f"temperature {temperature:.4f} on {fitted['frames']} frames of {args.dataset}: "
@@ -50,9 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     if problem is not None:
         print(f"caril-calibrate: {problem}", file=sys.stderr)
         return 1
+    if args.rule is not None:
+        print(f"correction rule {args.rule}: {fitted['rule']}")
     if args.write:
-        written = fitting.write_temperature(args.checkpoint, temperature)
+        written = fitting.write_temperature(args.checkpoint, temperature, fitted.get("rule"))
         print(f"wrote correction_temperature={temperature:.4f} to {written}")
+        if args.rule is not None:
+            print(f"wrote correction_rule={args.rule} and its parameters to {written}")
     return 0
 
 
