@@ -236,3 +236,5 @@ def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_
     primary = {frozenset(key.split("__vs__")) for key in results["primary"]}
     assert {frozenset((rule, other)) for rule in NEW_ARMS[:3] for other in ("caril", "classification_only")} <= primary
     assert not any("oracle_gate" in pair for pair in primary)  # an upper bound, never tested
+    explained = results["explain"]["nominal"]  # a condition outside every axis
+    assert all(explained[arm]["n_steps"] > 0 for arm in arms) and "## Why one head does better" in report

@@ -22,7 +22,7 @@ from caril_policy.evaluation.analysis.statistics import (
 from caril_policy.evaluation.closed_loop.arms import HANDOVER, SHARED_RUN, ArmContext, aliased, arm_spec
 from caril_policy.evaluation.closed_loop.conditions import Condition
 from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE, handover_metrics, logged_score
-from caril_policy.evaluation.closed_loop.rollout import Trial, run_trials
+from caril_policy.evaluation.closed_loop.rollout import EXPERT_COLUMNS, Trial, run_trials
 from caril_policy.evaluation.closed_loop.route_metrics import (
     SHAPE_METRICS,
     driving_metrics,
@@ -152,12 +152,17 @@ def run_arm(
 
 
 def step_scores(trial: Trial, key: dict, fps: int) -> pd.DataFrame:
-    """The trial's uncertainty scores per step with the steps left until it departed (inf: never)."""
+    """The trial's uncertainty scores per step with the steps left until it departed (inf: never), and what the
+    explanation reads (:mod:`caril_policy.evaluation.analysis.explain`): Algorithm 1's case, the expert's
+    steering and each head's error against it."""
     log = trial.steps
     scores = {name: logged_score(log, name).to_numpy() for name in SCORES}
     left = (len(log) - log["step"].to_numpy()) if trial.off_road else np.full(len(log), np.inf)
     scores = {name: values for name, values in scores.items() if not np.isnan(values).all()}  # the arm's own
-    return pd.DataFrame({**key, "step": log["step"].to_numpy(), "steps_to_departure": left, "fps": fps, **scores})
+    logged = {column: log[column].to_numpy(dtype=float) for column in ("case", *EXPERT_COLUMNS)}
+    return pd.DataFrame(
+        {**key, "step": log["step"].to_numpy(), "steps_to_departure": left, "fps": fps, **scores, **logged}
+    )
 
 
 def _mean_std(values: pd.Series, prefix: str) -> dict:

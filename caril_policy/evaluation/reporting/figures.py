@@ -5,6 +5,7 @@ from pathlib import Path
 from caril_policy.evaluation.closed_loop.arm_names import driving_arms
 from caril_policy.evaluation.closed_loop.experiment import Protocol
 from caril_policy.evaluation.closed_loop.rollout import Trial
+from caril_policy.evaluation.reporting.explain_section import plot_explain
 from caril_policy.evaluation.reporting.plots import (
     plot_auroc,
     plot_axis,
@@ -47,6 +48,8 @@ def write_figures(
     }
     for name, axis in results["axes"].items():
         figures[f"axis_{name}"] = plot_axis(name, axis, driving_arms(protocol.arms), directory / f"axis_{name}.png")
+    if results.get("explain"):
+        figures["explain"] = plot_explain(results["explain"], directory / "explain.png")
     if results["handover"]:
         condition = results["setup"]["handover_condition"]
         figures["handover"] = plot_handover(results["handover"], condition, directory / "handover.png")

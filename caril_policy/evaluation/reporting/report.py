@@ -12,6 +12,7 @@ from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, P
 from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover, policy_arms
 from caril_policy.evaluation.reporting.axes_section import axes_section
 from caril_policy.evaluation.reporting.cells import interval, number, points, rate_cell
+from caril_policy.evaluation.reporting.explain_section import explain_section
 
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
 ALPHA = 0.05
@@ -460,6 +461,7 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         f"![departures]({rel['departures']})",
         "",
         *axes_section(results, rel, driving),
+        *explain_section(results, rel),
         "## Paired comparisons",
         "",
         "Every compared pair of arms that drive alone (hand-over arms: their own section), on the same (run, "

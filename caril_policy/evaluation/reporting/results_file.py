@@ -59,6 +59,7 @@ def write_results(evaluation: Evaluation) -> None:
         "conditions": final["conditions"],
         "axes": final["axes"],
         "primary": final["primary"],
+        "explain": final["explain"],
         "checkpoints": checkpoints,
     }
     (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
