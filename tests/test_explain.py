@@ -7,7 +7,9 @@ import pytest
 
 from caril_policy.evaluation.analysis.explain import explain
 from caril_policy.evaluation.closed_loop.conditions import AXES, CONDITIONS
+from caril_policy.evaluation.offline.uncertainty_quality import misclassification_detection, offline_quality
 from caril_policy.evaluation.reporting.explain_section import explain_section, plot_explain
+from caril_policy.evaluation.reporting.report import msp_findings
 
 SCALE = 4.0  # the limit is |expert| >= 0.25 action units
 
@@ -78,3 +80,36 @@ def test_the_report_says_the_numbers_and_shows_the_figure(explained, tmp_path):
     assert "| curvature 3 | caril | 0.400 | 0.200 | 0.400 | 0.500 | 0% / 25% / 0% / 75% | 50% |" in text
     assert "![explain](figures/explain.png)" in text
     assert explain_section({}, {}) == []
+
+
+def _frames(n: int = 40) -> dict:
+    """Frames whose classifier is wrong on the first quarter, where max p is lowest; the regression's errors
+    are elsewhere (the last quarter), where max p is high."""
+    rng = np.random.default_rng(0)
+    label = rng.integers(0, 11, n)
+    logits = np.full((n, 11), -1.0)
+    wrong = np.arange(n) < n // 4
+    logits[np.arange(n), np.where(wrong, (label + 3) % 11, label)] = np.where(wrong, 0.5, 4.0)
+    target = np.zeros(n)
+    regression = np.where(np.arange(n) >= 3 * n // 4, 1.0, 0.0)
+    probs = np.exp(logits) / np.exp(logits).sum(axis=1, keepdims=True)
+    entropy = -(probs * np.log(probs + 1e-8)).sum(axis=1)
+    return {
+        "label": label,
+        "logits": logits,
+        "target": target,
+        "regression": regression,
+        "one_minus_max_p": 1 - probs.max(axis=1),
+        "entropy": entropy,
+    }
+
+
+def test_max_p_is_judged_on_the_classifiers_own_mistakes_beside_the_regressions():
+    frames = _frames()
+    assert misclassification_detection(frames)["one_minus_max_p"] == {"auroc": 1.0, "rate": 0.25}
+    quality = offline_quality({"r1": {"test": frames}, "r2": {"test": frames}}, None, bin_width=2 / 11)
+    msp = quality["uncertainty"]["test"]["one_minus_max_p"]
+    assert msp["misclassification_auroc"] == 1.0 and msp["misclassification_auroc_ci95"] == [1.0, 1.0]
+    assert msp["auroc"] < 0.5  # the regression errs where the classifier is sure: max p cannot see it
+    (line,) = msp_findings(quality["uncertainty"])
+    assert "misclassifications (25% of the frames) with AUROC 1.00" in line

@@ -5,7 +5,10 @@
   Brier, a reliability curve from scikit-learn) before and after temperature scaling, and how well
   each uncertainty score (:data:`caril_policy.uncertainty.SCORES`) flags frames whose regression error
   exceeds one bin width: AUROC and AUPRC (scikit-learn), and the risk-coverage curve with its area
-  (AURC: mean absolute error of the kept frames as the least confident ones are dropped).
+  (AURC: mean absolute error of the kept frames as the least confident ones are dropped). The fair test
+  of the classifier's own scores as well: how well ``one_minus_max_p`` and ``entropy`` flag the frames the
+  classifier itself gets wrong (argmax != label): the maximum-softmax-probability baseline of Hendrycks &
+  Gimpel (2017), ``misclassification_auroc`` beside each score's AUROC for regression errors.
 * Closed loop, per step of every trial: AUROC of "the car leaves the lane within the next k steps"
   from each score, and the median lead time between the first step whose score exceeds its
   threshold (the score's 90th percentile on the validation set) and the departure.
@@ -29,6 +32,7 @@ ECE_BINS = 15
 COVERAGE_POINTS = 21  # risk-coverage curve stored at 0, 5, ..., 100% coverage
 HORIZONS = (10, 20)  # steps ahead for closed-loop failure prediction
 THRESHOLD_QUANTILE = 0.9
+MISCLASSIFICATION_SCORES = ("one_minus_max_p", "entropy")  # the classifier's own scores (MSP baseline)
 
 
 @torch.no_grad()
@@ -112,6 +116,32 @@ def detection(scores: dict[str, np.ndarray], error: np.ndarray, bin_width: float
     return result
 
 
+def misclassification_detection(frames: dict) -> dict:
+    """Per classifier score: AUROC at flagging the frames whose most probable class is not the label (``None``
+    when every frame or none is misclassified), and the misclassification rate."""
+    wrong = frames["logits"].argmax(axis=1) != frames["label"]
+    both = 0 < wrong.sum() < len(wrong)
+    return {
+        score: {"auroc": float(roc_auc_score(wrong, frames[score])) if both else None, "rate": float(wrong.mean())}
+        for score in MISCLASSIFICATION_SCORES
+        if score in frames
+    }
+
+
+def _misclassification_summary(by_run: dict[str, dict]) -> dict:
+    """Per classifier score, the mean over runs of its misclassification AUROC (Student-t interval) and rate."""
+    per_run = {run: misclassification_detection(frames) for run, frames in by_run.items()}
+    summary = {}
+    for score in next(iter(per_run.values())):
+        aurocs = [per_run[run][score]["auroc"] for run in per_run]
+        summary[score] = {
+            "misclassification_auroc": _mean(aurocs),
+            "misclassification_auroc_ci95": t_interval(aurocs),
+            "misclassification_rate": _mean([per_run[run][score]["rate"] for run in per_run]),
+        }
+    return summary
+
+
 def offline_quality(per_run: dict[str, dict[str, dict]], validation: dict[str, dict] | None, bin_width: float) -> dict:
     """Calibration and error detection per split, from ``per_run[run][split]`` frame predictions and
     (optionally) each run's validation frames (temperature fit and score thresholds)."""
@@ -134,6 +164,8 @@ def offline_quality(per_run: dict[str, dict[str, dict]], validation: dict[str, d
             for run, f in by_run.items()
         }
         summary = _detection_summary(detections)
+        for score, entry in _misclassification_summary(by_run).items():
+            summary[score] |= entry
         if len(runs) > 1:
             ensemble = ensemble_frames(list(by_run.values()))
             error = np.abs(ensemble["regression"] - ensemble["target"])

@@ -305,15 +305,33 @@ def _score_interval(entry: dict, key: str) -> str:
 
 def uncertainty_table(uncertainty: dict) -> list[str]:
     lines = [
-        "| split | score | AUROC | AUPRC | AURC | frames with error > 1 bin |",
-        "|---|---|---|---|---|---|",
+        "| split | score | AUROC | AUPRC | AURC | frames with error > 1 bin | AUROC, own misclassification |",
+        "|---|---|---|---|---|---|---|",
     ]
     for split, scores in uncertainty.items():
         for score, e in scores.items():
+            own = _score_interval(e, "misclassification_auroc") if "misclassification_auroc" in e else "–"
             lines.append(
                 f"| {split} | {score} | {_score_interval(e, 'auroc')} | {_score_interval(e, 'auprc')} | "
-                f"{_score_interval(e, 'aurc')} | {100 * e['error_rate']:.1f}% |"
+                f"{_score_interval(e, 'aurc')} | {100 * e['error_rate']:.1f}% | {own} |"
             )
+    return lines
+
+
+def msp_findings(uncertainty: dict) -> list[str]:
+    """Per split: max p as the detector of the classifier's own mistakes (the maximum-softmax-probability
+    baseline) beside its AUROC for the regression's errors."""
+    lines = []
+    for split, scores in uncertainty.items():
+        e = scores.get("one_minus_max_p")
+        if not e or "misclassification_auroc" not in e:
+            continue
+        rate = 100 * e["misclassification_rate"]
+        own, regression = _score_interval(e, "misclassification_auroc"), _score_interval(e, "auroc")
+        lines.append(
+            f"- **{split}**: max p flags the classifier's own misclassifications ({rate:.0f}% of the frames) with "
+            f"AUROC {own}, the regression's errors above one bin with AUROC {regression}."
+        )
     return lines
 
 
@@ -516,6 +534,12 @@ def write_report(results: dict, figures: dict[str, Path], path: Path) -> Path:
         "is one model: no interval).",
         "",
         *uncertainty_findings(results["uncertainty"]),
+        "",
+        "The fair test of max p (Hendrycks & Gimpel's maximum-softmax-probability baseline): how well it flags "
+        "the frames the classifier itself gets wrong (most probable bin != label), beside how well it flags the "
+        "regression's errors (the errors Algorithm 1 uses it for):",
+        "",
+        *msp_findings(results["uncertainty"]),
         "",
         *uncertainty_table(results["uncertainty"]),
         "",
