@@ -236,5 +236,13 @@ def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_
     primary = {frozenset(key.split("__vs__")) for key in results["primary"]}
     assert {frozenset((rule, other)) for rule in NEW_ARMS[:3] for other in ("caril", "classification_only")} <= primary
     assert not any("oracle_gate" in pair for pair in primary)  # an upper bound, never tested
+    assert results["setup"]["scenario_stream"] == "eval"
     explained = results["explain"]["nominal"]  # a condition outside every axis
     assert all(explained[arm]["n_steps"] > 0 for arm in arms) and "## Why one head does better" in report
+
+
+def test_caril_eval_refuses_a_tune_stream_for_the_paper_routes(tmp_path, capsys):
+    args = ["--checkpoint", str(tmp_path / "none"), "--conditions", "nominal,paper", "--scenario-stream", "tune"]
+    with pytest.raises(SystemExit) as exit_info:
+        eval_cli.main([*args, "--output", str(tmp_path / "eval")])
+    assert exit_info.value.code == 2 and "paper drive(s) the paper's fixed routes" in capsys.readouterr().err

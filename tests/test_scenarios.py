@@ -78,3 +78,24 @@ def test_world_round_trips_and_names_bad_settings():
         world.speed = 1.0  # type: ignore[misc]
     assert MAX_SPEED == Vehicle.MAX_SPEED
     assert World().steering_range == pytest.approx(math.radians(30))
+
+
+def test_tune_scenarios_never_overlap_the_evaluation_or_recorded_ones():
+    """Every distribution and every shift-axis level, several base seeds: no road and no episode seed of the tune
+    stream is an evaluation (or recorded) one; the paper's fixed routes have no tune stream."""
+    from caril_policy.evaluation.closed_loop.conditions import AXES, CONDITIONS
+
+    conditions = [c for c in CONDITIONS.values() if c.suite != "paper"]
+    conditions += [axis.condition(level) for axis in AXES.values() for level in range(1, len(axis.levels) + 1)]
+    for condition in conditions:
+        for base_seed in (0, 1, 7):
+            tune = condition.scenarios(60, base_seed, "town_b", 1, stream="tune")
+            others = [
+                s for stream in ("eval", "record") for s in condition.scenarios(60, base_seed, "town_b", 1, stream)
+            ]
+            assert not {s.route for s in tune} & {s.route for s in others}, condition.name
+            assert not {s.seed for s in tune} & {s.seed for s in others}, condition.name
+    with pytest.raises(ValueError, match="no tune stream"):
+        CONDITIONS["paper"].scenarios(3, 0, "town_b", 1, stream="tune")
+    with pytest.raises(ValueError, match="unknown scenario stream 'tuning'"):
+        draw_scenario("train", 0, stream="tuning")

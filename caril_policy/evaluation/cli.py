@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--town", default="town_b", help=f"the paper suite's town, one of {list(TOWNS)}")
     world.add_argument("--trials", type=int, default=10, help="the paper suite's trials per route (paper: 10)")
     world.add_argument("--seed", type=int, default=0, help="base seed of the scenarios")
+    world.add_argument(
+        "--scenario-stream",
+        default="eval",
+        help="eval (the evaluation) or tune: scenarios of their own, never evaluation ones, for choices made before "
+        "the evaluation (which correction rule to evaluate; docs/evaluation.md)",
+    )
     parser.add_argument("--n-points", type=int, default=DEFAULT_POINTS, help="resampled points per curve")
     parser.add_argument("--device", default="cpu", help="torch device for the policy")
     parser.add_argument(

@@ -91,6 +91,7 @@ def build_plan(
     town: str,
     trials: int,
     seed: int,
+    scenario_stream: str,
     n_points: int,
     device: str,
     workers: int,
@@ -120,6 +121,14 @@ def build_plan(
         checked_handover_conditions = tuple(c.name for c in check_conditions(split(handover_conditions)))
     except ValueError as error:
         raise UsageError(str(error)) from error
+    if scenario_stream not in ("eval", "tune"):
+        raise UsageError(f"--scenario-stream {scenario_stream}: choose eval or tune")
+    fixed = [c.name for c in checked_conditions if c.suite == "paper"]
+    if scenario_stream != "eval" and fixed:
+        raise UsageError(
+            f"--scenario-stream {scenario_stream}: {', '.join(fixed)} drive(s) the paper's fixed routes, which have "
+            "the evaluation stream only; leave them out of --conditions"
+        )
     if handover_hold < 1:
         raise UsageError(f"--handover-hold must be at least 1, got {handover_hold}")
     if extra_arms and set(checked_handover_conditions) - {c.name for c in checked_conditions}:
@@ -171,6 +180,7 @@ def build_plan(
         paper_town=town,
         paper_trials=trials,
         n_points=n_points,
+        stream=scenario_stream,
         arm_conditions={
             arm.name: checked_handover_conditions for arm in checked_arms if arm.name.startswith(HANDOVER + ":")
         },

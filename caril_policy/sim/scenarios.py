@@ -3,8 +3,10 @@
 :func:`draw_scenario` turns (distribution, index, base seed, stream) into a :class:`Scenario`,
 deterministically: a route of straights and arcs (turn count, directions, radii, arc angles, straight
 lengths) and a lane width drawn from the distribution's ranges, and the episode seed from which the
-env draws the spawn offset and the disturbance sequence at reset. The stream keeps recording
-(``"record"``) and evaluation (``"eval"``) scenarios apart, so a test scenario is never a recorded one.
+env draws the spawn offset and the disturbance sequence at reset. The stream (:data:`STREAMS`) keeps
+recording (``"record"``), tuning (``"tune"``) and evaluation (``"eval"``) scenarios apart, so a test
+scenario is never a recorded one, and what is chosen by driving the tune stream (a correction rule, a
+threshold) is never chosen on the scenarios it is then evaluated on.
 
 Distributions (uniform draws; S = straight [m], turns as (radius [m], arc [deg])):
 
@@ -96,6 +98,14 @@ def check_distribution(name: str) -> ScenarioDistribution:
     return DISTRIBUTIONS[name]
 
 
+STREAMS = {
+    "record": "demonstrations (caril-collect)",
+    "pilot": "the few episodes that choose the recording's steering range",
+    "tune": "closed-loop choices made before the evaluation (caril-eval --scenario-stream tune)",
+    "eval": "the evaluation's scenarios",
+}
+
+
 def _words(*parts: int | str) -> list[int]:
     return [part if isinstance(part, int) else zlib.crc32(part.encode()) for part in parts]
 
@@ -112,6 +122,8 @@ def draw_scenario(
     distribution = spec.name
     if index < 0 or base_seed < 0:
         raise ValueError(f"index and base_seed must be non-negative, got {index} and {base_seed}")
+    if stream not in STREAMS:
+        raise ValueError(f"unknown scenario stream {stream!r}; valid choices: {', '.join(STREAMS)}")
     sequence = np.random.SeedSequence(_words(base_seed, distribution, stream, index))
     geometry_seed, episode_seed = sequence.spawn(2)
     rng = np.random.default_rng(geometry_seed)

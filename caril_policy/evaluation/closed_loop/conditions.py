@@ -46,12 +46,19 @@ class Condition:
     def world(self, trained: World) -> World:
         return trained.replace(**self.world_overrides)
 
-    def scenarios(self, count: int, seed: int, paper_town: str, paper_trials: int) -> list[Scenario]:
-        """``count`` scenarios of the suite (for ``paper``: ``paper_trials`` per route of ``paper_town``)."""
+    def scenarios(
+        self, count: int, seed: int, paper_town: str, paper_trials: int, stream: str = "eval"
+    ) -> list[Scenario]:
+        """``count`` scenarios of the suite from ``stream`` (for ``paper``: ``paper_trials`` per route of
+        ``paper_town``; its routes are fixed, so it has the evaluation stream only)."""
         if self.suite == "paper":
+            if stream != "eval":
+                raise ValueError(
+                    f"the {self.name} condition drives the paper's fixed routes: it has no {stream} stream"
+                )
             return paper_scenarios(paper_town, paper_trials, seed)
         distribution = dataclasses.replace(DISTRIBUTIONS[self.suite], **self.distribution_changes)
-        return draw_scenarios(distribution, count, seed, stream="eval")
+        return draw_scenarios(distribution, count, seed, stream=stream)
 
 
 @dataclass(frozen=True)

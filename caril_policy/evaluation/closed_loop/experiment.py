@@ -61,6 +61,7 @@ class Protocol:
     paper_trials: int
     n_points: int
     arm_conditions: dict[str, tuple[str, ...]] | None = None  # conditions an arm runs in (default: all)
+    stream: str = "eval"  # the scenario stream: "tune" to choose before the evaluation (sim.scenarios.STREAMS)
 
     def runs_in(self, arm: str, condition: Condition) -> bool:
         return (
@@ -68,7 +69,7 @@ class Protocol:
         )
 
     def condition_scenarios(self, condition: Condition) -> list[Scenario]:
-        return condition.scenarios(self.scenarios, self.seed, self.paper_town, self.paper_trials)
+        return condition.scenarios(self.scenarios, self.seed, self.paper_town, self.paper_trials, self.stream)
 
 
 def stream_seed(scenario: Scenario, arm: str, run: int) -> int:

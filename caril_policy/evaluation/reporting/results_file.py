@@ -40,6 +40,7 @@ def write_results(evaluation: Evaluation) -> None:
             "scenarios_per_condition": protocol.scenarios,
             "paper_suite": {"town": protocol.paper_town, "trials_per_route": protocol.paper_trials},
             "seed": protocol.seed,
+            "scenario_stream": protocol.stream,
             "conditions": {c.name: c.description for c in protocol.conditions},
             "axes": {
                 axis: [c.name for c in levels.values()] for axis, levels in driven_axes(protocol.conditions).items()
