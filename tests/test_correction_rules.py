@@ -21,6 +21,7 @@ from caril_policy.correction import (
 )
 from caril_policy.correction_fit import MIN_FRAMES, fit_disagreement_threshold, fit_gate
 from caril_policy.evaluation import cli as eval_cli
+from caril_policy.evaluation.analysis.statistics import adjust_pairs
 from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES
 from caril_policy.evaluation.closed_loop.arms import ARMS, ArmContext, LoadedPolicy
 from caril_policy.evaluation.closed_loop.rollout import run_trials
@@ -233,12 +234,31 @@ def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_
     report = (tmp_path / "eval" / "report.md").read_text()
     for arm in NEW_ARMS:
         assert arm in results["arms"] and arm in results["conditions"]["nominal"]["arms"] and arm in report
-    primary = {frozenset(key.split("__vs__")) for key in results["primary"]}
-    assert {frozenset((rule, other)) for rule in NEW_ARMS[:3] for other in ("caril", "classification_only")} <= primary
-    assert not any("oracle_gate" in pair for pair in primary)  # an upper bound, never tested
+    named = {f"{rule}__vs__{other}" for rule in NEW_ARMS[:3] for other in ("caril", "classification_only")}
+    assert named <= set(results["primary"]) and all("nominal" in results["primary"][key] for key in named)
+    assert not any("oracle_gate" in key for key in results["primary"])  # an upper bound, never tested
     assert results["setup"]["scenario_stream"] == "eval"
     explained = results["explain"]["nominal"]  # a condition outside every axis
     assert all(explained[arm]["n_steps"] > 0 for arm in arms) and "## Why one head does better" in report
+
+
+def test_a_primary_pair_held_in_the_other_order_is_reported_in_the_named_order():
+    """The arms' order makes a condition's pair caril__vs__caril_blend; the primary test is caril_blend - caril."""
+    pair = {
+        "rescued": 1,
+        "lost": 4,
+        "mcnemar_p": 0.4,
+        "run_p": 0.3,
+        "departure_difference": {"mean": 0.1, "ci95": [0.02, 0.2]},
+        "run_differences": {"r1": 0.05, "r2": 0.15},
+    }
+    primary: dict = {}
+    adjust_pairs({"held_out": {"paired": {"caril__vs__caril_blend": pair}}}, primary, set())
+    assert list(primary) == ["caril_blend__vs__caril"]
+    test = primary["caril_blend__vs__caril"]["held_out"]
+    assert test["difference"] == -0.1 and test["ci95"] == [-0.2, -0.02]
+    assert test["run_differences"] == {"r1": -0.05, "r2": -0.15} and test["family"] == "primary"
+    assert pair["departure_difference"]["mean"] == 0.1  # the condition's own pair is left as it is
 
 
 def test_caril_eval_refuses_a_tune_stream_for_the_paper_routes(tmp_path, capsys):

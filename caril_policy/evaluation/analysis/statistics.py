@@ -146,6 +146,13 @@ def is_primary(a: str, b: str) -> bool:
     return (a, b) in PRIMARY_PAIRS or (b, a) in PRIMARY_PAIRS
 
 
+def primary_key(key: str) -> str:
+    """A primary pair's ``a__vs__b`` key in the order :data:`PRIMARY_PAIRS` names it (a condition's pairs follow
+    the order of the arms given)."""
+    a, b = key.split("__vs__")
+    return key if (a, b) in PRIMARY_PAIRS else f"{b}__vs__{a}"
+
+
 def _adjust(members: list[dict], family_name: str) -> None:
     for member in members:
         member["family"] = family_name
@@ -163,6 +170,7 @@ def adjust_pairs(conditions: dict, primary: dict, axis_levels: set[str]) -> dict
     the primary family, Benjamini-Hochberg over the secondary one. A pair without discordant outcomes is no
     test (p = 1 whatever the data): it stays out of its family, with p_adjusted 1."""
     families: dict[str, list[dict]] = {name: [] for name in FAMILIES}
+    reversed_pairs = set()  # (primary key, condition) of the pairs a condition holds as b__vs__a
     for name, condition in conditions.items():
         for key, pair in condition["paired"].items():
             if "__vs__" not in key:
@@ -170,21 +178,26 @@ def adjust_pairs(conditions: dict, primary: dict, axis_levels: set[str]) -> dict
             tested = bool(pair["rescued"] + pair["lost"])
             pair.update(p_value=tested_p(pair), p_adjusted=1.0, tested=tested)
             if is_primary(*key.split("__vs__")) and name not in axis_levels:
-                primary.setdefault(key, {})[name] = pair
+                primary.setdefault(primary_key(key), {})[name] = pair
+                if primary_key(key) != key:
+                    reversed_pairs.add((primary_key(key), name))
                 continue
             families["secondary"].append(pair)
     families["primary"] = [test for tests in primary.values() for test in tests.values()]
     for name, members in families.items():
         _adjust(members, name)
-    for tests in primary.values():
+    for key, tests in primary.items():
         for name, test in tests.items():
             if name in conditions:  # the condition's pair itself, seen as a primary test
-                tests[name] = primary_view(test)
+                tests[name] = primary_view(test, flip=(key, name) in reversed_pairs)
     return conditions
 
 
-def primary_view(pair: dict) -> dict:
-    """A condition's pair in the shape of an axis' primary test."""
-    difference = pair["departure_difference"]
+def primary_view(pair: dict, flip: bool = False) -> dict:
+    """A condition's pair in the shape of an axis' primary test (``flip``: the pair is b - a, the test a - b)."""
+    difference, sign = pair["departure_difference"], -1.0 if flip else 1.0
+    interval = difference["ci95"] and sorted(sign * bound for bound in difference["ci95"])
     keys = ("p_value", "p_adjusted", "family", "tested", "n_training_runs")
-    return {"difference": difference["mean"], "ci95": difference["ci95"]} | {k: pair.get(k) for k in keys}
+    view = {"difference": None if difference["mean"] is None else sign * difference["mean"], "ci95": interval}
+    view["run_differences"] = {run: sign * d for run, d in pair.get("run_differences", {}).items()}
+    return view | {k: pair.get(k) for k in keys}
