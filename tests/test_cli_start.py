@@ -75,6 +75,7 @@ DEFERRED = {
     ("caril_policy/lerobot_patches.py", "caril_policy.sim.lerobot_env"),
     ("caril_policy/configuration_caril.py", "caril_policy.sim.world"),
     ("caril_policy/sim/world.py", "caril_policy.sim.camera"),
+    ("caril_policy/sim/world.py", "caril_policy.sim.corruption"),
     ("caril_policy/sim/world.py", "caril_policy.sim.raster"),
     ("caril_policy/data/metadata.py", "caril_policy.steering"),
     ("caril_policy/data/hub/cards.py", "caril_policy.steering"),

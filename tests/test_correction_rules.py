@@ -234,16 +234,18 @@ def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_
     report = (tmp_path / "eval" / "report.md").read_text()
     for arm in NEW_ARMS:
         assert arm in results["arms"] and arm in results["conditions"]["nominal"]["arms"] and arm in report
-    named = {f"{rule}__vs__{other}" for rule in NEW_ARMS[:3] for other in ("caril", "classification_only")}
-    assert named <= set(results["primary"]) and all("nominal" in results["primary"][key] for key in named)
-    assert not any("oracle_gate" in key for key in results["primary"])  # an upper bound, never tested
+    paired = results["conditions"]["nominal"]["paired"]
+    named = {f"{other}__vs__{rule}" for rule in NEW_ARMS for other in ("caril", "classification_only")}
+    assert named <= set(paired) and all(paired[key]["family"] == "secondary" for key in named)
+    assert set(results["primary"]) == {"caril__vs__classification_only"}  # no regression arm ran
     assert results["setup"]["scenario_stream"] == "eval"
     explained = results["explain"]["nominal"]  # a condition outside every axis
     assert all(explained[arm]["n_steps"] > 0 for arm in arms) and "## Why one head does better" in report
 
 
 def test_a_primary_pair_held_in_the_other_order_is_reported_in_the_named_order():
-    """The arms' order makes a condition's pair caril__vs__caril_blend; the primary test is caril_blend - caril."""
+    """The arms' order makes a condition's pair classification_only__vs__caril; the primary test is
+    caril - classification_only."""
     pair = {
         "rescued": 1,
         "lost": 4,
@@ -253,9 +255,9 @@ def test_a_primary_pair_held_in_the_other_order_is_reported_in_the_named_order()
         "run_differences": {"r1": 0.05, "r2": 0.15},
     }
     primary: dict = {}
-    adjust_pairs({"held_out": {"paired": {"caril__vs__caril_blend": pair}}}, primary, set())
-    assert list(primary) == ["caril_blend__vs__caril"]
-    test = primary["caril_blend__vs__caril"]["held_out"]
+    adjust_pairs({"held_out": {"paired": {"classification_only__vs__caril": pair}}}, primary, set())
+    assert list(primary) == ["caril__vs__classification_only"]
+    test = primary["caril__vs__classification_only"]["held_out"]
     assert test["difference"] == -0.1 and test["ci95"] == [-0.2, -0.02]
     assert test["run_differences"] == {"r1": -0.05, "r2": -0.15} and test["family"] == "primary"
     assert pair["departure_difference"]["mean"] == 0.1  # the condition's own pair is left as it is

@@ -29,15 +29,11 @@ CONFIDENCE = 0.95
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20260101
 # The comparisons the experiment is for, named before it runs: the correction against the regression it
-# corrects (paper), and against the classification head alone; each rule beyond Algorithm 1 against both
-# heads' best arms so far (caril, classification_only). Only the pairs whose arms ran form the family;
-# the oracle gate is an upper bound, never tested. Every other pair is secondary.
-NEW_RULES = ("caril_disagreement", "caril_blend", "caril_learned_gate")
-PRIMARY_PAIRS = (
-    ("caril", "regression"),
-    ("caril", "classification_only"),
-    *((rule, other) for rule in NEW_RULES for other in ("caril", "classification_only")),
-)
+# corrects (paper), and against the classification head alone. The rules beyond Algorithm 1 (caril_disagreement,
+# caril_blend, caril_learned_gate) stay secondary until one of them is chosen, on the tune stream, as the
+# improved correction (issue 17): naming all three primary would spend the family's power on candidates.
+# Every other pair is secondary; the oracle gate is an upper bound.
+PRIMARY_PAIRS = (("caril", "regression"), ("caril", "classification_only"))
 FAMILIES = {"primary": "holm", "secondary": "fdr_bh"}  # statsmodels' multipletests methods
 CORRECTIONS = {"holm": "Holm", "fdr_bh": "Benjamini-Hochberg"}
 
