@@ -7,11 +7,11 @@ DEMO_DIR ?= outputs/demo
 DEMO_EPISODES ?= 64
 DEMO_STEPS ?= 1500
 DEMO_RUNS ?= 3
-DEMO_SCENARIOS ?= 30
+DEMO_SCENARIOS ?= 20
 DEMO_CHECKPOINTS ?= last
-DEMO_ARMS ?= caril,regression,classification_only,expert,caril_disagreement,caril_blend,caril_learned_gate,oracle_gate,mc_dropout,ensemble
+DEMO_ARMS ?= caril,regression,classification_only,expert,caril_disagreement,caril_blend,caril_learned_gate,oracle_gate
 # Conditions: named ones and shift axes (every level of the axis, level 0 = nominal), docs/evaluation.md.
-DEMO_CONDITIONS ?= curvature,disturbed,held_out,dusk,paper
+DEMO_CONDITIONS ?= curvature,disturbed,held_out,paper
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
@@ -121,7 +121,7 @@ EXPERIMENT_CONDITIONS ?= curvature,lane_width,disturbance,lighting,blur,noise,oc
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=50 \
 		DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) \
-		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),caril_expected,caril_calibrated,regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
+		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),caril_expected,caril_calibrated,mc_dropout,ensemble,regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.05,0.2"
 

@@ -25,6 +25,7 @@ from caril_policy.dagger.comparison import table as dagger_table
 from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
 from caril_policy.evaluation.closed_loop.arm_names import EXPERT, driving_arms
 from caril_policy.evaluation.reporting.axes_section import axes_section, axes_summary_table
+from caril_policy.evaluation.reporting.explain_section import explain_section
 from caril_policy.evaluation.reporting.report import (
     calibration_table,
     departures_table,
@@ -173,6 +174,7 @@ def results_page(record: Path) -> str:
         figure("departures.png"),
         "",
         *axes_section(results, {p.stem: f"{record.name}/{p.name}" for p in record.glob("axis_*.png")}, driving),
+        *explain_section(results, {p.stem: f"{record.name}/{p.name}" for p in record.glob("explain.png")}),
         "## Paired comparisons",
         "",
         "Same (run, scenario) pairs; exact McNemar p pooled over runs (descriptive), the run-aware p (t-test over "
