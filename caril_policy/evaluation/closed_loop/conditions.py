@@ -91,33 +91,22 @@ def _shifted(values: tuple[float, float], by: float) -> tuple[float, float]:
 
 
 _TRAIN = DISTRIBUTIONS["train"]
+
+
+def _range_axis(name: str, factor: str, field: str, label: str, change, amounts: tuple[float, ...]) -> Axis:
+    """An axis that moves one range of the training distribution: level k's is ``change(range, amounts[k - 1])``."""
+    levels = []
+    for amount in amounts:
+        low, high = change(getattr(_TRAIN, field), amount)
+        levels.append((f"{label} {low:g}-{high:g} m", {}, {field: (low, high)}))
+    return Axis(name, factor, tuple(levels))
+
+
 AXES: dict[str, Axis] = {
     axis.name: axis
     for axis in (
-        Axis(
-            "curvature",
-            "turn radii scaled",
-            tuple(
-                (
-                    f"radius {_scaled(_TRAIN.radius, s)[0]:g}-{_scaled(_TRAIN.radius, s)[1]:g} m",
-                    {},
-                    {"radius": _scaled(_TRAIN.radius, s)},
-                )
-                for s in (0.85, 0.75, 0.675, 0.6)
-            ),
-        ),
-        Axis(
-            "lane_width",
-            "lanes wider",
-            tuple(
-                (
-                    f"lane width {_shifted(_TRAIN.lane_width, d)[0]:g}-{_shifted(_TRAIN.lane_width, d)[1]:g} m",
-                    {},
-                    {"lane_width": _shifted(_TRAIN.lane_width, d)},
-                )
-                for d in (0.25, 0.5, 0.75, 1.0)
-            ),
-        ),
+        _range_axis("curvature", "turn radii scaled", "radius", "radius", _scaled, (0.85, 0.75, 0.675, 0.6)),
+        _range_axis("lane_width", "lanes wider", "lane_width", "lane width", _shifted, (0.25, 0.5, 0.75, 1.0)),
         Axis(
             "disturbance",
             "OU steering disturbance added to the applied action",

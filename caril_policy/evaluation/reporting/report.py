@@ -178,7 +178,8 @@ def summary(results: dict) -> list[str]:
         *([confidence] if confidence else []),
         f"- {setup['n_training_runs']} training run(s) x {setup['scenarios_per_condition']} scenarios per condition, "
         f"paired by (run, scenario). *Significant* means: the run-aware p (a t-test over training runs of the "
-        f"per-run paired difference in departure rate: runs are the units) adjusted within its family is below "
+        f"per-run paired difference in departure rate: runs are the units, {setup['n_training_runs']} runs give "
+        f"{max(setup['n_training_runs'] - 1, 0)} degrees of freedom) adjusted within its family is below "
         f"{ALPHA} (primary: the pairs above on each axis' mean and each condition outside an axis, "
         f"{CORRECTIONS[FAMILIES['primary']]}; all others: {CORRECTIONS[FAMILIES['secondary']]}).",
     ]
