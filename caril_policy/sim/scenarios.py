@@ -102,6 +102,7 @@ STREAMS = {
     "record": "demonstrations (caril-collect)",
     "pilot": "the few episodes that choose the recording's steering range",
     "tune": "closed-loop choices made before the evaluation (caril-eval --scenario-stream tune)",
+    "dagger": "the roads caril-dagger's rounds drive (caril_policy.dagger.rounds)",
     "eval": "the evaluation's scenarios",
 }
 
