@@ -38,7 +38,7 @@ from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-e
 from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
 from caril_policy.evaluation.closed_loop.lerobot_arm import LerobotArm, LoadedLerobotPolicy
 from caril_policy.modeling_caril import CarilPolicy
-from caril_policy.steering import bin_centers, to_action_units
+from caril_policy.steering import to_action_units
 from caril_policy.uncertainty import ensemble_spread, mc_dropout, single_pass_scores
 
 # Per-step diagnostics every arm reports (NaN where an arm has none), in action units where steering;
@@ -244,7 +244,7 @@ def _diagnostics(regression, probs, correction, steered, policy: CarilPolicy) ->
     scale = policy.config.steering_scale
     return {
         "regression": to_action_units(regression, scale),
-        "class_expectation": to_action_units(probs @ bin_centers(policy.bin_edges), scale),
+        "class_expectation": to_action_units(class_expectation(probs, policy.bin_edges), scale),
         "confidence": correction.confidence,
         "entropy": correction.entropy,
         "case": correction.case,
