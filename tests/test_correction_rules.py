@@ -178,20 +178,10 @@ def test_the_policy_setting_is_checked_and_names_its_flag():
     assert CarilConfig(**common).rule() == CorrectionRule("algorithm1")
 
 
-@pytest.fixture(scope="module")
-def sure_policy() -> LoadedPolicy:
-    """An untrained policy whose classifier is sure of the rightmost bin: the heads disagree everywhere."""
-    torch.manual_seed(0)
-    policy, preprocessor, postprocessor = pilotnet_policy()
-    with torch.no_grad():
-        policy.model.classification_head[-1].bias[10] = 30.0
-    return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
-
-
-def test_the_oracle_gate_steers_with_the_head_closer_to_the_expert(sure_policy):
+def test_the_oracle_gate_steers_with_the_head_closer_to_the_expert(steering_policy):
     scenarios = draw_scenarios("train", 2, base_seed=3)
     (trial, _) = run_trials(
-        ARMS["oracle_gate"].build(ArmContext(sure_policy)), scenarios, World(image_size=(64, 64)), [1, 2]
+        ARMS["oracle_gate"].build(ArmContext(steering_policy)), scenarios, World(image_size=(64, 64)), [1, 2]
     )
     steps = trial.steps
     best = np.minimum(steps["regression_error"].abs(), steps["class_error"].abs())

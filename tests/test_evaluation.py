@@ -96,16 +96,6 @@ def test_summaries_per_arm_and_paired_arms():
 
 
 @pytest.fixture(scope="module")
-def steering_policy() -> LoadedPolicy:
-    """A 64x64 pilotnet policy whose classifier is sure of the rightmost bin (case 2 while near zero)."""
-    torch.manual_seed(0)
-    policy, preprocessor, postprocessor = pilotnet_policy()
-    with torch.no_grad():
-        policy.model.classification_head[-1].bias[10] = 30.0
-    return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
-
-
-@pytest.fixture(scope="module")
 def uncertain_policy() -> LoadedPolicy:
     """A 64x64 pilotnet policy whose classifier leans to the centre bin without being sure (case 4: the
     sampled correction draws around the regression)."""
