@@ -1,8 +1,11 @@
 """caril-dagger through its console script on a real pipeline (caril-collect -> caril-prepare ->
-lerobot-train): labels within the budget, an aggregated dataset LeRobot loads and lerobot-train trains,
-provenance columns outside ``observation.*``, and a resumed round writing the same dataset."""
+lerobot-train): labels within the budget with their mirrored copies, an aggregated dataset LeRobot loads and
+lerobot-train trains from scratch on every frame of, provenance columns outside ``observation.*``, random and
+confidence labels from the same visits, rounds never driving an evaluation road, and a resumed round writing
+the same dataset."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -11,18 +14,30 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from lerobot.datasets import LeRobotDataset
 
 from caril_policy.dagger import cli as dagger_cli
-from caril_policy.dagger.rounds import TEST_INTERRUPT_ENV
+from caril_policy.dagger.rounds import TEST_INTERRUPT_ENV, Settings, evaluation_scenarios, round_scenarios
 from caril_policy.dagger.strategies import parse_strategy
 from caril_policy.data.lerobot_io import data_files, read_columns
-from caril_policy.data.metadata import DAGGER_EXPERT_KEY, DAGGER_ROUND_KEY, DAGGER_SCORE_KEY
+from caril_policy.data.metadata import (
+    DAGGER_EXPERT_KEY,
+    DAGGER_ROUND_KEY,
+    DAGGER_SCORE_KEY,
+    LANE_KEY,
+    POSE_KEY,
+    SOURCE_FLIPPED_KEY,
+)
+from caril_policy.evaluation.closed_loop.conditions import AXES, CONDITIONS
 from caril_policy.evaluation.reporting.readme import dagger_page, store_records
+from caril_policy.steering import bin_edges, mirror_bin, steering_labels
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
 CONFIDENCE = "confidence:one_minus_max_p"
+HG_DAGGER = "hg_dagger:one_minus_max_p"
+STRATEGIES = ("bc", "dagger", HG_DAGGER, CONFIDENCE, "random")
 BUDGET = 30
 
 
@@ -61,55 +76,124 @@ def dagger_args(work: Path, output: Path, strategies: str) -> list:
 @pytest.fixture(scope="module")
 def compared(trained) -> Path:
     output = trained / "compared"
-    run("caril-dagger", *dagger_args(trained, output, f"bc,dagger,{CONFIDENCE}"))
+    run("caril-dagger", *dagger_args(trained, output, ",".join(STRATEGIES)))
     return output
 
 
 def test_every_strategy_labels_within_the_budget_and_is_compared_paired(compared):
     results = json.loads((compared / "results.json").read_text())
-    assert set(results["strategies"]) == {"bc", "dagger", CONFIDENCE}
+    assert results["setting"] | {"name": "deployment", "target": "held_out"} == results["setting"]
+    assert results["training"]["mode"] == "from_scratch" and set(results["strategies"]) == set(STRATEGIES)
     for entry in results["strategies"].values():
         start, first = entry["rounds"]
-        assert start["labels"] == 0 and start["departures"] == results["initial"]["departures"]
-        assert list(first["per_run"]) == ["train"]
+        assert (
+            start["labels"] == start["expert_burden"] == 0 and start["departures"] == results["initial"]["departures"]
+        )
+        assert list(first["per_run"]) == ["train"] and first["n"] == 2 and len(first["ci95"]) == 2
         assert 0 < first["labels"] <= BUDGET and first["labels"] <= first["visited"]
-        assert first["n"] == 2 and len(first["ci95"]) == 2
-    assert results["strategies"]["bc"]["rounds"][1]["visited_expert_share"] == 1.0
-    assert results["strategies"]["dagger"]["rounds"][1]["visited_expert_share"] == 0.0
-    assert set(results["paired"]) == {f"{CONFIDENCE}__vs__bc", f"{CONFIDENCE}__vs__dagger", "dagger__vs__bc"}
-    assert {"rescued", "lost", "mcnemar_p"} <= set(results["paired"]["dagger__vs__bc"])
-    assert set(results["against_start"]) == set(results["strategies"])
-    assert results["against_start"]["bc"]["n_pairs"] == 2
+    rounds = {name: entry["rounds"][1] for name, entry in results["strategies"].items()}
+    assert rounds["bc"]["visited_expert_share"] == 1.0 and rounds["bc"]["expert_burden"] == 2 * rounds["bc"]["labels"]
+    for name in ("dagger", CONFIDENCE, "random"):
+        assert rounds[name]["visited_expert_share"] == 0.0 and rounds[name]["expert_burden"] == rounds[name]["labels"]
+    hg = rounds[HG_DAGGER]  # only take-over states are labelled, and the expert drove at least those
+    assert hg["labels_expert_driving"] == hg["labels"] and hg["expert_burden"] >= 2 * hg["labels"]
+    assert set(results["paired"]) == {f"{a}__vs__{b}" for i, a in enumerate(STRATEGIES) for b in STRATEGIES[i + 1 :]}
+    for pair in [*results["paired"].values(), *results["against_start"].values()]:
+        assert {"rescued", "lost", "mcnemar_p", "run_p", "p_adjusted", "departure_difference"} <= set(pair)
+        assert pair["family"] == "secondary" and pair["n_pairs"] == 2
     report = (compared / "report.md").read_text()
-    assert "McNemar" in report and "dagger.png" in report and (compared / "dagger.png").stat().st_size > 0
+    assert "Sanity check" in report and "Benjamini-Hochberg" in report
+    for figure in ("dagger.png", "dagger_burden.png"):
+        assert figure in report and (compared / figure).stat().st_size > 0
 
 
-def test_the_aggregated_dataset_loads_keeps_provenance_out_of_observations_and_trained(trained, compared):
+def test_a_round_trains_from_scratch_on_every_frame_of_the_aggregate_with_mirrored_labels(trained, compared):
     round_dir = compared / "train" / "confidence_one_minus_max_p" / "round_1"
     dataset = LeRobotDataset("local/round_1", root=round_dir / "dataset")
+    labels = LeRobotDataset("local/labels", root=round_dir / "labels")
     base = LeRobotDataset("local/base", root=trained / "prepared" / "train")
     record = json.loads((round_dir / "dataset" / "meta" / "caril.json").read_text())["dagger"]["rounds"][0]
-    assert dataset.meta.total_frames == base.meta.total_frames + record["labels"]
-    assert dataset.meta.total_episodes == base.meta.total_episodes + 2
+    assert dataset.meta.total_frames == base.meta.total_frames + 2 * record["labels"]  # each label and its mirror
+    assert dataset.meta.total_episodes == base.meta.total_episodes + labels.meta.total_episodes
+    assert record["sampler"].startswith("uniform")
     provenance = {DAGGER_ROUND_KEY, DAGGER_SCORE_KEY, DAGGER_EXPERT_KEY}
-    assert provenance <= set(dataset.meta.features)
+    assert provenance <= set(dataset.meta.features) and provenance <= set(dataset.meta.stats)
     assert not any(key.startswith("observation.") for key in provenance)
-    assert provenance <= set(dataset.meta.stats)
     columns = read_columns(round_dir / "dataset", [DAGGER_ROUND_KEY, DAGGER_SCORE_KEY, DAGGER_EXPERT_KEY])
     added = columns[DAGGER_ROUND_KEY].reshape(-1) == 1
-    assert added.sum() == record["labels"] and not added[: base.meta.total_frames].any()
+    assert added.sum() == 2 * record["labels"] and not added[: base.meta.total_frames].any()
     assert np.isnan(columns[DAGGER_SCORE_KEY].reshape(-1)[~added]).all()
     assert columns[DAGGER_EXPERT_KEY].reshape(-1)[~added].all()
-    assert columns[DAGGER_EXPERT_KEY].reshape(-1)[added].sum() == record["labels_expert_driving"]
     scores = columns[DAGGER_SCORE_KEY].reshape(-1)[added]
     assert np.isfinite(scores).all() and 0 <= scores.min() <= scores.max() <= 1
-    # lerobot-train continued the starting checkpoint on the aggregated dataset
+    # the mirrored copies: image reversed, steering and lane negated, classes mirrored, the pose kept
+    rows = read_columns(round_dir / "labels", ["action", LANE_KEY, POSE_KEY, SOURCE_FLIPPED_KEY, "episode_index"])
+    flipped = rows[SOURCE_FLIPPED_KEY].reshape(-1)
+    assert flipped.sum() == (~flipped).sum() == record["labels"]
+    for key, sign in (("action", -1), (LANE_KEY, -1), (POSE_KEY, 1)):
+        np.testing.assert_array_equal(rows[key][flipped], sign * rows[key][~flipped])
+    config = json.loads((round_dir / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    edges = bin_edges(config["num_bins"])
+    action = torch.from_numpy(rows["action"].reshape(-1).astype(np.float32))
+    classes = steering_labels(action, config["steering_scale"], edges)
+    assert torch.equal(
+        classes[torch.from_numpy(flipped)], mirror_bin(classes[torch.from_numpy(~flipped)], len(edges) - 1)
+    )
+    first_mirror = int(np.flatnonzero(flipped)[0])
+    original, mirror = labels[0]["observation.images.front"], labels[first_mirror]["observation.images.front"]
+    assert torch.equal(mirror, original.flip(-1))
+    # lerobot-train trained a fresh network (the base run's recipe) on at least every frame of the aggregate
     checkpoint = round_dir / "train" / "checkpoints" / "last" / "pretrained_model"
     train_config = json.loads((checkpoint / "train_config.json").read_text())
+    base_config = json.loads(
+        (trained / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text()
+    )
     assert Path(train_config["dataset"]["root"]) == (round_dir / "dataset").resolve()
-    assert train_config["policy"]["type"] == "caril" and train_config["steps"] == 2
+    assert train_config["policy"]["pretrained_path"] is None and train_config["seed"] == base_config["seed"]
+    assert train_config["batch_size"] == base_config["batch_size"]
+    assert train_config["steps"] == max(2, math.ceil(dataset.meta.total_frames / train_config["batch_size"]))
     item = dataset[dataset.meta.total_frames - 1]
     assert item["observation.images.front"].shape == (3, 64, 64) and bool(item[DAGGER_ROUND_KEY] == 1)
+
+
+def test_random_and_confidence_label_different_states_of_the_same_visits(compared):
+    round_dirs = {name: compared / "train" / name.replace(":", "_") / "round_1" for name in ("random", CONFIDENCE)}
+    records = {
+        name: json.loads((d / "labels" / "meta" / "dagger_round.json").read_text()) for name, d in round_dirs.items()
+    }
+    assert records["random"]["visited"] == records[CONFIDENCE]["visited"]  # the same policy on the same roads
+    assert records["random"]["labels"] == records[CONFIDENCE]["labels"] == BUDGET
+    states = {}
+    for name, d in round_dirs.items():
+        rows = read_columns(d / "labels", [POSE_KEY, SOURCE_FLIPPED_KEY])
+        states[name] = {tuple(pose) for pose in rows[POSE_KEY][~rows[SOURCE_FLIPPED_KEY].reshape(-1)].tolist()}
+    assert states["random"] != states[CONFIDENCE]
+    assert np.isnan(read_columns(round_dirs["random"] / "labels", [DAGGER_SCORE_KEY])[DAGGER_SCORE_KEY]).all()
+
+
+def _settings(target: str, seed: int) -> Settings:
+    return Settings(
+        runs=(), dataset="", val_dataset=None, strategies=("bc",), rounds=3, budget=1, scenarios_per_round=10,
+        target=target, training="from_scratch", steps=None, warm_start_lr=1e-4, warm_start_epochs=1.0,
+        eval_scenarios=30, handover_rate=0.1, hold=10, mc_passes=2, max_steps=None, seed=seed,
+    )  # fmt: skip
+
+
+def test_rounds_never_drive_a_road_of_the_targets_evaluation():
+    """Every target (each condition but the paper's, each axis level) and several seeds: the rounds' adapt
+    roads are not evaluation roads, and the evaluation is caril-eval's scenarios of that condition."""
+    targets = [name for name, c in CONDITIONS.items() if c.suite != "paper"]
+    targets += [f"{axis}:{k}" for axis in AXES for k in range(1, len(AXES[axis].levels) + 1)]
+    for target in targets:
+        for seed in (0, 5):
+            settings = _settings(target, seed)
+            driven = [s for r in range(1, settings.rounds + 1) for s in round_scenarios(settings, r)]
+            evaluated = evaluation_scenarios(settings)
+            assert len({s.route for s in driven}) == 30, target
+            assert not {s.route for s in driven} & {s.route for s in evaluated}, target
+            assert not {s.seed for s in driven} & {s.seed for s in evaluated}, target
+    held_out = evaluation_scenarios(_settings("held_out", 0))
+    assert held_out == CONDITIONS["held_out"].scenarios(30, 0, "town_b", 1)
 
 
 def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained, compared, tmp_path):
@@ -138,11 +222,25 @@ def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained
 
 
 def test_strategies_choose_their_labels():
-    visits = [{"score": s} for s in (0.1, 0.9, 0.3, 0.8, 0.2)]
+    visits = [{"score": s, "expert_driving": d} for s, d in ((0.1, False), (0.9, True), (0.3, True), (0.8, False))]
     assert parse_strategy("dagger").select(visits, 3) == [0, 1, 2]
-    assert parse_strategy("bc").select(visits, 10) == [0, 1, 2, 3, 4]
+    assert parse_strategy("bc").select(visits, 10) == [0, 1, 2, 3]
     assert parse_strategy(CONFIDENCE).select(visits, 2) == [1, 3]  # the two least confident, in visit order
-    for name, message in (("confidence:ensemble_std", "unknown score"), ("thrifty", "unknown strategy")):
+    assert parse_strategy(HG_DAGGER).select(visits, 10) == [1, 2]  # the take-over states only
+    scores = np.random.default_rng(0).random(200)
+    many = [{"score": s} for s in scores]
+    drawn = parse_strategy("random").select(many, 20, (0, 1, 1))
+    assert (
+        drawn
+        == parse_strategy("random").select(many, 20, (0, 1, 1))
+        != parse_strategy("random").select(many, 20, (0, 1, 2))
+    )
+    assert len(set(drawn)) == 20 and drawn == sorted(drawn) and drawn != parse_strategy(CONFIDENCE).select(many, 20)
+    for name, message in (
+        ("confidence:ensemble_std", "unknown score"),
+        ("hg_dagger:x", "unknown score"),
+        ("thrifty", "unknown strategy"),
+    ):
         with pytest.raises(ValueError, match=message):
             parse_strategy(name)
 
@@ -152,7 +250,8 @@ def test_strategies_choose_their_labels():
     [
         (("--strategies", "dagger,nope"), "unknown strategy 'nope'"),
         (("--rounds", 0), "--rounds must be at least 1"),
-        (("--eval-condition", "paper"), "unknown --eval-condition 'paper'"),
+        (("--target", "paper"), "--target 'paper' drives the paper's fixed routes"),
+        (("--training", "fast"), "unknown --training 'fast'"),
         (("--handover-rate", 1.5), "--handover-rate must be in"),
         (("--val-dataset", "/nonexistent"), "--val-dataset: no LeRobot dataset at /nonexistent"),
     ],
@@ -164,8 +263,8 @@ def test_bad_input_is_refused_before_any_work(trained, tmp_path, extra, message,
     assert not (tmp_path / "out").exists()
 
 
-def test_confidence_needs_a_validation_set(trained, tmp_path, capsys):
-    args = [str(a) for a in dagger_args(trained, tmp_path / "out", CONFIDENCE)]
+def test_hg_dagger_needs_a_validation_set(trained, tmp_path, capsys):
+    args = [str(a) for a in dagger_args(trained, tmp_path / "out", HG_DAGGER)]
     index = args.index("--val-dataset")
     with pytest.raises(SystemExit):
         dagger_cli.main(args[:index] + args[index + 2 :])
@@ -182,5 +281,7 @@ def test_the_results_page_is_generated_from_the_run(compared, tmp_path):
     text = dagger_page(results_dir / "dagger")
     results = json.loads((compared / "results.json").read_text())
     assert f"| bc | 1 | {results['strategies']['bc']['rounds'][1]['labels']:.0f} |" in text
-    assert "McNemar" in text and "![dagger](dagger/dagger.png)" in text
-    assert (results_dir / "dagger" / "dagger.png").is_file()
+    assert "McNemar" in text and "![dagger](dagger/dagger.png)" in text and "dagger/dagger_burden.png" in text
+    assert (results_dir / "dagger" / "dagger.png").is_file() and (
+        results_dir / "dagger" / "dagger_burden.png"
+    ).is_file()

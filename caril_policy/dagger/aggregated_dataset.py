@@ -3,7 +3,8 @@
 Round 0 is the prepared training split with the provenance columns of
 :func:`~caril_policy.data.metadata.dagger_features` added by LeRobot's ``add_features`` (round 0, no
 score, expert driving). Each round writes its labelled frames as a LeRobotDataset of the same features
-(one episode per scenario, the frames in the order visited) and LeRobot's ``aggregate_datasets``
+(per scenario one episode, the frames in the order visited, and its mirrored copy, as caril-prepare
+mirrors the demonstrations) and LeRobot's ``aggregate_datasets``
 appends it to the previous round's dataset; stats come from LeRobot, ``meta/caril.json`` from the
 source plus a ``dagger`` record of every round. Every dataset is written next to its final path and
 renamed into place, so an interrupted round never leaves one that looks complete.
@@ -31,13 +32,16 @@ from caril_policy.data.metadata import (
     DAGGER_EXPERT_KEY,
     DAGGER_ROUND_KEY,
     DAGGER_SCORE_KEY,
+    MIRRORED_COMPONENTS,
     SOURCE_EPISODE_KEY,
     SOURCE_FLIPPED_KEY,
     SOURCE_FRAME_KEY,
     build_task,
     dagger_features,
+    image_key,
     raw_frame,
 )
+from caril_policy.data.prepare.split_writer import mirror_frame
 from caril_policy.json_values import to_jsonable
 from caril_policy.lerobot_patches import lerobot_speedups, quiet_datasets
 
@@ -87,47 +91,53 @@ def write_labels(
     root: Path, repo_id: str, base: Path, visits: list[dict], chosen: list[int], scenarios, record: dict
 ) -> None:
     """The labelled frames ``visits[chosen]`` (at least one) as a LeRobotDataset with ``base``'s features
-    at ``root``: one episode per scenario, labelled with the expert's action at each state; ``record``
-    (the round's summary) goes to its ``meta/dagger_round.json``."""
+    at ``root``, labelled with the expert's action at each state: per scenario one episode in the order
+    visited and one of its mirrored copies (caril-prepare's :func:`mirror_frame`: image reversed, steering
+    and lane negated, ``source.flipped`` true); ``record`` (the round's summary) goes to its
+    ``meta/dagger_round.json``. A round that labels nothing (hg_dagger without a take-over) writes the
+    record alone."""
+    staging = _staging(root)
     if not chosen:
-        raise ValueError("a round must label at least one frame")
-
+        (staging / ROUND_RECORD).parent.mkdir(parents=True)
+        write_text_atomic(staging / ROUND_RECORD, json.dumps(to_jsonable(record), indent=2))
+        os.rename(staging, root)
+        return
     meta = LeRobotDatasetMetadata(repo_id=f"local/{base.name}", root=base)
     features = {key: value for key, value in meta.features.items() if key not in LEROBOT_COLUMNS}
     camera = next(key for key in features if key.startswith("observation.images.")).removeprefix("observation.images.")
-    staging = _staging(root)
+    episodes: dict[int, list[dict]] = {}
+    for index in chosen:
+        visit = visits[index]
+        scenario = scenarios[visit["scenario"]]
+        frame = raw_frame(
+            camera,
+            visit["image"],
+            build_task(scenario.suite, scenario.route.name),
+            action=visit["action"],
+            executed_action=visit["executed_action"],
+            pose=visit["pose"],
+            lane=visit["lane"],
+            progress=visit["progress"],
+            expert_steering=visit["expert_steering"],
+        )
+        episodes.setdefault(visit["scenario"], []).append(
+            frame
+            | {
+                SOURCE_EPISODE_KEY: np.array([-1]),
+                SOURCE_FRAME_KEY: np.array([-1]),
+                DAGGER_ROUND_KEY: np.array([record["round"]]),
+                DAGGER_SCORE_KEY: np.array([visit["score"]], dtype=np.float32),
+                DAGGER_EXPERT_KEY: np.array([visit["expert_driving"]]),
+            }
+        )
     with lerobot_speedups(), quiet_datasets():
         dataset = LeRobotDataset.create(repo_id, fps=meta.fps, features=features, root=staging, use_videos=False)
-        episode = None
-        for index in chosen:
-            visit = visits[index]
-            if episode is not None and visit["scenario"] != episode:
+        for frames in episodes.values():
+            for mirrored in (False, True):
+                for frame in frames:
+                    copy = mirror_frame(frame, {image_key(camera)}, MIRRORED_COMPONENTS) if mirrored else frame
+                    dataset.add_frame(copy | {SOURCE_FLIPPED_KEY: np.array([mirrored])})
                 dataset.save_episode()
-            episode = visit["scenario"]
-            scenario = scenarios[episode]
-            frame = raw_frame(
-                camera,
-                visit["image"],
-                build_task(scenario.suite, scenario.route.name),
-                action=visit["action"],
-                executed_action=visit["executed_action"],
-                pose=visit["pose"],
-                lane=visit["lane"],
-                progress=visit["progress"],
-                expert_steering=visit["expert_steering"],
-            )
-            dataset.add_frame(
-                frame
-                | {
-                    SOURCE_EPISODE_KEY: np.array([-1]),
-                    SOURCE_FRAME_KEY: np.array([-1]),
-                    SOURCE_FLIPPED_KEY: np.array([False]),
-                    DAGGER_ROUND_KEY: np.array([record["round"]]),
-                    DAGGER_SCORE_KEY: np.array([visit["score"]], dtype=np.float32),
-                    DAGGER_EXPERT_KEY: np.array([visit["expert_driving"]]),
-                }
-            )
-        dataset.save_episode()
         dataset.finalize()
     write_text_atomic(staging / ROUND_RECORD, json.dumps(to_jsonable(record), indent=2))
     _publish(staging, root)
@@ -145,6 +155,12 @@ def append(previous: Path, labels: Path, output: Path, repo_id: str, record: dic
     staging = _staging(output)
     meta = read_caril_metadata(previous)
     sources = [previous, labels]
+    if record["labels"] == 0:  # nothing labelled: the previous dataset again, with this round's record
+        shutil.copytree(previous, staging)
+        meta["dagger"]["rounds"].append(record)
+        write_caril_metadata(staging, meta)
+        _publish(staging, output)
+        return
     with lerobot_speedups(), quiet_datasets():
         aggregate_datasets(
             repo_ids=[f"local/{path.name}" for path in sources],

@@ -1,5 +1,14 @@
-"""The comparison of a caril-dagger run: departures against expert labels per strategy, paired tests at
-the last round (the same evaluation scenarios for every checkpoint), a figure and the report's words."""
+"""The comparison of a caril-dagger run: departures on the target's evaluation scenarios against expert labels
+and against the expert's burden per strategy and round, with run-aware intervals and paired tests (the same
+evaluation scenarios for every checkpoint, so outcomes pair by (run, scenario)), two figures and the
+report's words.
+
+Intervals and tests come from :mod:`caril_policy.evaluation.analysis.statistics`, as caril-eval's: a
+round's departure rate has the two-level bootstrap interval (runs, then scenarios); a pair has McNemar's
+counts (descriptive), the run-aware p over the runs' paired differences and the bootstrap interval of the
+difference. Every pair tested (each strategy's rounds against the starting checkpoints, the strategies
+against each other at the last round) is one family with a Benjamini-Hochberg correction.
+"""
 
 from __future__ import annotations
 
@@ -9,183 +18,269 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from caril_policy.dagger.aggregated_dataset import read_round_record
-from caril_policy.dagger.rounds import Settings, round_dir
-from caril_policy.evaluation.analysis.statistics import paired_departures, t_interval, wilson_interval
+from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, setting
+from caril_policy.evaluation.analysis.statistics import (
+    adjust_family,
+    hierarchical_bootstrap,
+    paired_departures,
+    run_aware_p,
+    t_interval,
+    tested_p,
+)
 from caril_policy.evaluation.reporting.plots import plot_departure_curves
 from caril_policy.evaluation.reporting.report import ALPHA
 
-FIGURE = "dagger.png"
+FIGURE = "dagger.png"  # departures against expert labels
+BURDEN_FIGURE = "dagger_burden.png"  # departures against the expert's burden
+INTERVAL = "95% interval over runs and scenarios"
 
 
 def collect_results(settings: Settings, output: Path) -> dict:
-    """results.json of a finished run, from the files its rounds wrote: per strategy and round, the
-    departures pooled over runs x scenarios (95% Wilson interval), each run's rate and their t interval,
-    and the labels used (mean per run); paired tests of the last round by (run, scenario)."""
+    """results.json of a finished run, from the files its rounds wrote (see the module docs); labels and
+    the expert's burden are the means per run, summed over the rounds so far."""
     runs = [name for name, _ in settings.runs]
-    initial = {run: json.loads((output / run / "initial_eval.json").read_text()) for run in runs}
-    strategies, final = {}, {"start": _departed(initial)}
+    initial = {run: _read(output / run / "initial_eval.json") for run in runs}
+    start = _departed(initial)
+    strategies, last, tests = {}, {}, []
     for name in settings.strategies:
-        outcomes, labels = [initial], {run: 0 for run in runs}
-        records = [None]
+        rounds = [_round_entry(0, initial, None, None)]
+        so_far = {"labels": dict.fromkeys(runs, 0), "expert_burden": dict.fromkeys(runs, 0)}
         for r in range(1, settings.rounds + 1):
-            round_records = {run: read_round_record(round_dir(output, run, name, r) / "labels") for run in runs}
-            for run in runs:
-                labels[run] += round_records[run]["labels"]
-            records.append(round_records | {"labels_so_far": dict(labels)})
-            outcomes.append(
-                {run: json.loads((round_dir(output, run, name, r) / "eval.json").read_text()) for run in runs}
-            )
-        strategies[name] = {"rounds": [_round_entry(r, outcomes[r], records[r]) for r in range(settings.rounds + 1)]}
-        final[name] = _departed(outcomes[-1])
-    paired = {f"{a}__vs__{b}": paired_departures(final[a], final[b]) for a, b in _pairs(settings.strategies)}
-    against_start = {name: paired_departures(final[name], final["start"]) for name in settings.strategies}
+            here = {run: round_dir(output, run, name, r) for run in runs}
+            records = {run: read_round_record(here[run] / "labels") for run in runs}
+            for key, values in so_far.items():
+                for run in runs:
+                    values[run] += records[run][key]
+            outcomes = {run: _read(here[run] / "eval.json") for run in runs}
+            training = {run: _read(here[run] / "training.json") for run in runs}
+            entry = _round_entry(r, outcomes, records, training) | {k: _mean(v) for k, v in so_far.items()}
+            entry["vs_start"] = _paired(_departed(outcomes), start)
+            tests.append(entry["vs_start"])
+            rounds.append(entry)
+            last[name] = _departed(outcomes)
+        strategies[name] = {"rounds": rounds}
+    paired = {f"{a}__vs__{b}": _paired(last[a], last[b]) for a, b in combinations(settings.strategies, 2)}
+    tests += paired.values()
+    adjust_family(tests, "secondary")
     return {
+        "setting": setting(settings.target),
+        "training": _training(settings),
         "settings": settings.to_dict(),
         "n_training_runs": len(runs),
-        "initial": _pooled(initial),
+        "initial": strategies[settings.strategies[0]]["rounds"][0],
         "strategies": strategies,
         "paired": paired,
-        "against_start": against_start,
+        "against_start": {name: entry["rounds"][-1]["vs_start"] for name, entry in strategies.items()},
     }
+
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def _mean(per_run: dict) -> float:
+    return float(np.mean(list(per_run.values())))
+
+
+def _training(settings: Settings) -> dict:
+    """results.json's ``training``: the mode and its settings (the base recipe of the first run)."""
+    recipe = base_recipe(settings.runs[0][1])
+    entry = {"mode": settings.training, "steps_per_round": settings.steps, "batch_size": recipe["batch_size"]}
+    if settings.training == "from_scratch":
+        rule = "the base run's steps (at least one pass over the aggregate), learning rate and seed; a fresh network"
+        return entry | {"rule": rule, "base_steps": recipe["steps"], "seed": "the base run's"}
+    rule = "from the last checkpoint, warm_start_epochs passes over the aggregate at warm_start_lr"
+    return entry | {"rule": rule, "lr": settings.warm_start_lr, "epochs": settings.warm_start_epochs}
 
 
 def _departed(outcomes: dict[str, dict]) -> pd.Series:
     """Departures of every run's evaluation, indexed by (run, scenario)."""
     pairs = [(run, scenario) for run, o in outcomes.items() for scenario in o["scenarios"]]
-    return pd.Series([d for o in outcomes.values() for d in o["departed"]], index=pd.MultiIndex.from_tuples(pairs))
+    index = pd.MultiIndex.from_tuples(pairs, names=["run", "scenario"])
+    return pd.Series([d for o in outcomes.values() for d in o["departed"]], index=index, dtype=bool)
 
 
-def _pooled(outcomes: dict[str, dict]) -> dict:
-    departures = sum(o["departures"] for o in outcomes.values())
-    n = sum(o["n"] for o in outcomes.values())
-    rates = {run: o["departure_rate"] for run, o in outcomes.items()}
-    return {
-        "departures": departures,
-        "n": n,
-        "departure_rate": departures / n,
-        "ci95": wilson_interval(departures, n),
+def _paired(a: pd.Series, b: pd.Series) -> dict:
+    """``a`` against ``b`` (departures on the same (run, scenario) index): McNemar's counts, the per-run
+    differences in departure rate (a - b) with the run-aware p, and the difference's bootstrap interval."""
+    difference = (a.astype(float) - b.astype(float).reindex(a.index)).rename("departure").reset_index()
+    per_run = difference.groupby("run")["departure"].mean()
+    pair = paired_departures(a, b.reindex(a.index)) | {
+        "departure_difference": hierarchical_bootstrap(difference, "departure"),
+        "run_differences": {run: float(d) for run, d in per_run.items()},
+        "n_training_runs": len(per_run),
+        "run_p": run_aware_p(per_run.tolist(), int(difference["scenario"].nunique())),
+    }
+    return pair | {"p_value": tested_p(pair), "tested": bool(pair["rescued"] + pair["lost"])}
+
+
+def _round_entry(round_index: int, outcomes: dict[str, dict], records: dict | None, training: dict | None) -> dict:
+    departed = _departed(outcomes)
+    frame = departed.astype(float).rename("departure").reset_index()
+    rates = {run: float(o["departure_rate"]) for run, o in outcomes.items()}
+    entry = {
+        "round": round_index,
+        "labels": 0.0,
+        "expert_burden": 0.0,
+        "departures": int(departed.sum()),
+        "n": len(departed),
+        "departure_rate": float(departed.mean()),
+        "ci95": hierarchical_bootstrap(frame, "departure")["ci95"],
         "per_run": rates,
         "per_run_ci95": t_interval(list(rates.values())),
     }
-
-
-def _round_entry(round_index: int, outcomes: dict[str, dict], records: dict | None) -> dict:
-    entry = {"round": round_index, "labels": 0.0} | _pooled(outcomes)
     if records is None:
         return entry
-    per_run = [records[run] for run in outcomes]
+    per_run = list(records.values())
     return entry | {
-        "labels": float(np.mean(list(records["labels_so_far"].values()))),
         "labels_round": float(np.mean([r["labels"] for r in per_run])),
         "labels_expert_driving": float(np.mean([r["labels_expert_driving"] for r in per_run])),
         "visited": float(np.mean([r["visited"] for r in per_run])),
         "visited_expert_share": float(np.mean([r["visited_expert_share"] for r in per_run])),
-        "thresholds": {run: records[run]["threshold"] for run in outcomes},
+        "thresholds": {run: record["threshold"] for run, record in records.items()},
+        "training_steps": {run: plan["steps"] for run, plan in training.items()},
     }
 
 
-def _pairs(strategies: tuple[str, ...]) -> list[tuple[str, str]]:
-    """Every confidence strategy against every other strategy, and dagger against bc."""
-    confidence = [s for s in strategies if s.startswith("confidence:")]
-    others = [s for s in strategies if s not in confidence]
-    baselines = [("dagger", "bc")] if {"dagger", "bc"} <= set(others) else []
-    return [*((a, b) for a in confidence for b in others), *combinations(confidence, 2), *baselines]
-
-
-def plot_curves(results: dict, path: Path) -> Path:
-    """Departure rate (95% Wilson interval) against the expert labels used, one line per strategy."""
-
-    lines = {name: ([r["labels"] for r in e["rounds"]], e["rounds"]) for name, e in results["strategies"].items()}
-    title = f"data aggregation at equal expert labels, {results['settings']['eval_condition']}"
-    return plot_departure_curves(lines, "expert labels added (per training run)", title, path)
+def plot_curves(results: dict, output: Path) -> list[Path]:
+    """Departure rate (run-aware 95% interval) against the expert labels used (``FIGURE``) and against the
+    expert's burden (``BURDEN_FIGURE``), one line per strategy, under ``output``."""
+    target = results["setting"]["target"]
+    paths = []
+    for key, figure, xlabel in (
+        ("labels", FIGURE, "expert labels added (per training run)"),
+        ("expert_burden", BURDEN_FIGURE, "expert burden: steps driven + states labelled (per run)"),
+    ):
+        lines = {name: ([r[key] for r in e["rounds"]], e["rounds"]) for name, e in results["strategies"].items()}
+        title = f"data aggregation on {target}"
+        paths.append(plot_departure_curves(lines, xlabel, title, output / figure, interval=INTERVAL))
+    return paths
 
 
 def table(results: dict) -> list[str]:
-    """Departures per strategy and round, pooled over runs, with each run's rate and the labels used so far."""
+    """Departures per strategy and round, pooled over runs, with each run's rate, labels and burden so far."""
     runs = list(results["initial"]["per_run"])
     lines = [
-        f"| strategy | round | labels per run | expert-driven labels | departures | rate (95% CI) | "
-        f"{' / '.join(runs)} |",
+        f"| strategy | round | labels per run | expert burden | departures | rate (95% CI) | {' / '.join(runs)} |",
         "|---|---|---|---|---|---|---|",
     ]
     for name, entry in results["strategies"].items():
         for r in entry["rounds"]:
             low, high = r["ci95"]
-            expert = f"{r['labels_expert_driving']:.0f}" if "labels_expert_driving" in r else ""
             per_run = " / ".join(f"{100 * rate:.0f}%" for rate in r["per_run"].values())
             lines.append(
-                f"| {name} | {r['round']} | {r['labels']:.0f} | {expert} | {r['departures']}/{r['n']} | "
-                f"{100 * r['departure_rate']:.0f}% ({100 * low:.0f}-{100 * high:.0f}%) | {per_run} |"
+                f"| {name} | {r['round']} | {r['labels']:.0f} | {r['expert_burden']:.0f} | {r['departures']}/{r['n']} "
+                f"| {100 * r['departure_rate']:.0f}% ({100 * low:.0f}-{100 * high:.0f}%) | {per_run} |"
             )
     return lines
 
 
-def findings(results: dict) -> list[str]:
-    """In words: whether confidence-triggered labels beat the others at the last round, with the tests
-    (exact McNemar on the (run, scenario) pairs; significance after a Benjamini-Hochberg correction over
-    all the pairs tested), and how the last round compares with the starting checkpoints."""
-    settings, initial = results["settings"], results["initial"]
-    last = {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
-    pairs = list(results["paired"].items())
-    adjusted = stats.false_discovery_control([pair["mcnemar_p"] for _, pair in pairs]) if pairs else []
-    winners = {}
-    lines = []
-    for (key, pair), p_adjusted in zip(pairs, adjusted, strict=True):
-        a, b = key.split("__vs__")
-        if p_adjusted >= ALPHA:
-            verdict = "no significant difference"
-        else:
-            better = a if pair["rescued"] > pair["lost"] else b
-            winners.setdefault(better, []).append(b if better == a else a)
-            verdict = f"**{better} departs less**"
-        lines.append(
-            f"- {a} ({last[a]['departures']}/{last[a]['n']}, {last[a]['labels']:.0f} labels per run) vs {b} "
-            f"({last[b]['departures']}/{last[b]['n']}, {last[b]['labels']:.0f}): rescued {pair['rescued']}, "
-            f"lost {pair['lost']}, exact McNemar p = {pair['mcnemar_p']:.3g} (adjusted {p_adjusted:.3g}): {verdict}."
-        )
-    confidence = [name for name in last if name.startswith("confidence:")]
-    beaten = sorted({loser for name in confidence for loser in winners.get(name, [])} - set(confidence))
-    verdict = (
-        f"confidence-triggered labels ({', '.join(confidence)}) depart significantly less than {', '.join(beaten)}"
-        if beaten
-        else f"confidence-triggered labels ({', '.join(confidence)}) beat no other strategy significantly"
+def _verdict(pair: dict, a: str, b: str) -> str:
+    if pair["p_adjusted"] >= ALPHA:
+        return "no significant difference"
+    return f"**{a if pair['lost'] < pair['rescued'] else b} departs less**"
+
+
+def _pair_line(a: str, b: str, pair: dict, last: dict) -> str:
+    return (
+        f"- {a} ({last[a]['departures']}/{last[a]['n']}, {last[a]['labels']:.0f} labels per run) vs {b} "
+        f"({last[b]['departures']}/{last[b]['n']}, {last[b]['labels']:.0f}): rescued {pair['rescued']}, lost "
+        f"{pair['lost']}, run-aware p = {pair['p_value']:.3g} (BH-adjusted {pair['p_adjusted']:.3g}; exact McNemar "
+        f"p = {pair['mcnemar_p']:.3g}): {_verdict(pair, a, b)}."
     )
-    start = []
-    for name, pair in results["against_start"].items():
-        change = "fewer" if pair["rescued"] > pair["lost"] else "more" if pair["rescued"] < pair["lost"] else "as many"
-        significant = "significant" if pair["mcnemar_p"] < ALPHA else "not significant"
-        start.append(
-            f"{name} {last[name]['departures']}/{last[name]['n']} ({change}; McNemar p = {pair['mcnemar_p']:.3g}, "
-            f"{significant})"
+
+
+def _winner(results: dict, last: dict) -> str:
+    """Which strategy departs least at the last round, and whether that is significant against every other."""
+    best = min(last, key=lambda name: last[name]["departure_rate"])
+    beaten, not_beaten = [], []
+    for key, pair in results["paired"].items():
+        a, b = key.split("__vs__")
+        if best in (a, b):
+            other = b if a == best else a
+            wins = pair["p_adjusted"] < ALPHA and (pair["lost"] < pair["rescued"]) == (a == best)
+            (beaten if wins else not_beaten).append(other)
+    if not not_beaten:
+        return f"**{best} wins**: it departs least and significantly less than every other strategy"
+    return (
+        f"{best} departs least ({last[best]['departures']}/{last[best]['n']}) but **no strategy wins**: not "
+        f"significantly less than {', '.join(not_beaten)}"
+    )
+
+
+def describe(results: dict) -> str:
+    """One sentence: the setting, the rounds and the training."""
+    settings, training, target = results["settings"], results["training"], results["setting"]
+    where = (
+        "the training distribution"
+        if target["name"] == "training_distribution"
+        else f"deployment on `{target['target']}`"
+    )
+    how = (
+        f"{training['mode']} (batch {training['batch_size']}"
+        + (f", lr {training['lr']:g}, {training['epochs']:g} passes" if training["mode"] == "warm_start" else "")
+        + ")"
+    )
+    return (
+        f"Setting: {where} ({target['description']}); {settings['rounds']} round(s) of "
+        f"{settings['scenarios_per_round']} roads of its adapt stream with at most {settings['budget']} expert labels "
+        f"each (plus their mirrored copies), training on the whole aggregate {how}, from each of "
+        f"{results['n_training_runs']} training run(s), evaluated on the same {settings['eval_scenarios']} "
+        "evaluation scenarios of the target per run (never driven in a round)."
+    )
+
+
+def findings(results: dict) -> list[str]:
+    """In words: the setting, the sanity check (dagger against bc), which strategy wins, every pair of the last
+    round and every strategy against the starting checkpoints (Benjamini-Hochberg over all these tests)."""
+    last = {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
+    lines = [describe(results), ""]
+    pairs = results["paired"]
+    sanity = pairs.get("bc__vs__dagger") or pairs.get("dagger__vs__bc")
+    if sanity is not None:
+        dagger_first = "dagger__vs__bc" in pairs
+        beats = sanity["p_adjusted"] < ALPHA and (sanity["lost"] < sanity["rescued"]) == dagger_first
+        lines.append(
+            f"Sanity check (the literature: DAgger beats behaviour cloning at equal labels): "
+            f"{'**dagger beats bc**' if beats else '**dagger does not beat bc significantly**'} "
+            f"(dagger {last['dagger']['departures']}/{last['dagger']['n']}, bc {last['bc']['departures']}/"
+            f"{last['bc']['n']})."
         )
-    return [
-        f"After {settings['rounds']} round(s) of at most {settings['budget']} labels each from each of "
-        f"{results['n_training_runs']} training run(s), on the same {settings['eval_scenarios']} "
-        f"`{settings['eval_condition']}` scenarios per run (pairs are (run, scenario); {len(pairs)} paired tests "
-        f"at {ALPHA} with a Benjamini-Hochberg correction): **{verdict}**."
-        if confidence
-        else f"After {settings['rounds']} round(s): no confidence strategy was run.",
-        f"The starting checkpoints departed in {initial['departures']}/{initial['n']}; after the last round, "
-        f"paired with them: {'; '.join(start)}.",
+    n_tests = len(pairs) + sum(len(e["rounds"]) - 1 for e in results["strategies"].values())
+    lines += [
+        f"After the last round ({n_tests} paired tests at {ALPHA}, Benjamini-Hochberg): {_winner(results, last)}.",
         "",
-        *lines,
+        *(_pair_line(*key.split("__vs__"), pair, last) for key, pair in pairs.items()),
     ]
+    start = results["initial"]
+    changes = []
+    for name, pair in results["against_start"].items():
+        change = "fewer" if pair["lost"] < pair["rescued"] else "more" if pair["lost"] > pair["rescued"] else "as many"
+        significant = "significant" if pair["p_adjusted"] < ALPHA else "not significant"
+        changes.append(
+            f"{name} {last[name]['departures']}/{last[name]['n']} ({change}; adjusted p = "
+            f"{pair['p_adjusted']:.3g}, {significant})"
+        )
+    lines += ["", f"The starting checkpoints departed in {start['departures']}/{start['n']}; after the last round: "
+              f"{'; '.join(changes)}."]  # fmt: skip
+    return lines
 
 
-def report(results: dict, figure: str) -> str:
+def report(results: dict) -> str:
     """report.md of a caril-dagger run."""
     return "\n".join(
         [
-            "# Confidence-triggered data aggregation",
+            "# Data aggregation on the target distribution",
             "",
             *findings(results),
             "",
             *table(results),
             "",
-            f"![departures against expert labels]({figure})",
+            f"![departures against expert labels]({FIGURE})",
+            "",
+            f"![departures against the expert's burden]({BURDEN_FIGURE})",
             "",
         ]
     )

@@ -1,12 +1,16 @@
 """The rounds of a caril-dagger run: for each starting checkpoint (training run), one strategy after the
 other, each stage resumable.
 
-A round ``r`` of a strategy from a run's checkpoint: (1) drive ``scenarios_per_round`` new roads of the
-training distribution (the same roads for every strategy and run) and (2) label at most ``budget`` of
-the visited states with the expert (:mod:`caril_policy.dagger.strategies`) -> ``labels/``; (3) append
-them to the previous round's dataset -> ``dataset/``; (4) continue training the previous round's
-checkpoint with ``lerobot-train --policy.path`` for ``steps`` steps -> ``train/``; (5) evaluate the new
-checkpoint -> ``eval.json``.
+The setting: the policy is deployed on a target condition (``--target``: a shift-axis level such as
+``curvature:3``, ``held_out``, or ``nominal`` for the training distribution itself) and asks for help there.
+A round ``r`` of a strategy from a run's checkpoint: (1) drive the round's ``scenarios_per_round`` roads of
+the target's ``adapt`` stream in the target's world (the same roads for every strategy and run) and (2)
+label at most ``budget`` of the visited states with the expert (:mod:`caril_policy.dagger.strategies`),
+each with its mirrored copy as caril-prepare makes them -> ``labels/``; (3) append them to the previous
+round's dataset -> ``dataset/``; (4) train on the whole aggregate with lerobot-train (:func:`training_plan`:
+``from_scratch`` with the base run's recipe, or ``warm_start`` from the last checkpoint) -> ``train/``; (5)
+evaluate the new checkpoint on the target's evaluation scenarios (its ``eval`` stream, never driven by a
+round) -> ``eval.json``.
 Each stage's output appears (by rename) only when it is complete, so ``--resume`` reruns the first
 missing stage and everything after it; a stage's inputs are the previous stages' files, so a resumed
 run writes the same datasets as an uninterrupted one.
@@ -20,6 +24,7 @@ the same roads and is evaluated on the same scenarios, so outcomes pair by (run,
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -35,19 +40,19 @@ from lerobot.datasets import LeRobotDataset
 from caril_policy.caril_metadata import write_text_atomic
 from caril_policy.dagger.aggregated_dataset import append, read_round_record, write_base, write_labels
 from caril_policy.dagger.strategies import Strategy, expert_visits, parse_strategy, policy_visits
-from caril_policy.evaluation.analysis.statistics import wilson_interval
 from caril_policy.evaluation.checkpoints import trained_world
 from caril_policy.evaluation.closed_loop.arms import CarilArm, load_policy
-from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
+from caril_policy.evaluation.closed_loop.conditions import NOMINAL, Condition, check_conditions
 from caril_policy.evaluation.closed_loop.experiment import stream_seed
 from caril_policy.evaluation.closed_loop.handover import HandoverArm, threshold_for_rate
 from caril_policy.evaluation.closed_loop.rollout import run_trials
 from caril_policy.evaluation.offline.uncertainty_quality import predict_frames
 from caril_policy.executor import LOCAL, Executor, run_on_ray
 from caril_policy.json_values import to_jsonable
-from caril_policy.sim import draw_scenario, draw_scenarios
 
-STREAM = "dagger"  # the scenario stream of the rounds' roads (recording and evaluation have their own)
+STREAM = "adapt"  # the scenario stream of the rounds' roads (recording and evaluation have their own)
+TRAINING = ("from_scratch", "warm_start")
+SAMPLER = "uniform over every frame of the aggregate (LeRobot's shuffled loader; no weighting of rounds)"
 EVAL_ARM = "caril"
 TEST_INTERRUPT_ENV = "CARIL_DAGGER_TEST_INTERRUPT"  # "<strategy>:<round>:<stage>": SIGKILL after that stage
 
@@ -63,9 +68,11 @@ class Settings:
     rounds: int
     budget: int  # expert labels per round
     scenarios_per_round: int
-    steps: int  # training steps per round
-    distribution: str
-    eval_condition: str
+    target: str  # the condition deployed on: the rounds' roads and the evaluation
+    training: str  # one of TRAINING
+    steps: int | None  # training steps per round (None: the training mode's rule, see training_plan)
+    warm_start_lr: float
+    warm_start_epochs: float
     eval_scenarios: int
     handover_rate: float
     hold: int
@@ -75,6 +82,33 @@ class Settings:
 
     def to_dict(self) -> dict:
         return to_jsonable(asdict(self))
+
+
+def target_condition(name: str) -> Condition:
+    """The condition ``--target`` names (a condition, or ``<axis>:<level>``); the paper's fixed routes have
+    no adapt stream, so they are refused."""
+    conditions = check_conditions([name])
+    if len(conditions) != 1:
+        raise ValueError(
+            f"--target {name!r} names {len(conditions)} conditions (an axis); name one level, e.g. {name}:3"
+        )
+    if conditions[0].suite == "paper":
+        raise ValueError(
+            f"--target {name!r} drives the paper's fixed routes: it has no adapt stream to drive rounds on"
+        )
+    return conditions[0]
+
+
+def setting(target: str) -> dict:
+    """results.json's ``setting``: deployment on a new road distribution, or rounds on the training one."""
+    condition = target_condition(target)
+    return {
+        "name": "training_distribution" if condition.name == NOMINAL else "deployment",
+        "target": condition.name,
+        "description": condition.description,
+        "rounds_stream": STREAM,
+        "evaluation_stream": "eval",
+    }
 
 
 def round_dir(output: Path, run: str, strategy: str, round_index: int) -> Path:
@@ -94,18 +128,23 @@ def dataset_of(output: Path, run: str, strategy: str, round_index: int) -> Path:
 
 
 def round_scenarios(settings: Settings, round_index: int):
-    """Round ``round_index``'s roads: the next ``scenarios_per_round`` of the dagger stream."""
-
+    """Round ``round_index``'s roads: the next ``scenarios_per_round`` of the target's adapt stream."""
     first = (round_index - 1) * settings.scenarios_per_round
-    return [
-        draw_scenario(settings.distribution, first + i, settings.seed, STREAM)
-        for i in range(settings.scenarios_per_round)
-    ]
+    drawn = target_condition(settings.target).scenarios(
+        first + settings.scenarios_per_round, settings.seed, "", 0, STREAM
+    )
+    return drawn[first:]
+
+
+def evaluation_scenarios(settings: Settings):
+    """The target's evaluation scenarios: the first ``eval_scenarios`` of its eval stream (caril-eval's)."""
+    return target_condition(settings.target).scenarios(settings.eval_scenarios, settings.seed, "", 0, "eval")
 
 
 def _world(loaded, settings: Settings):
-
-    return trained_world(loaded.policy.config).replace(max_steps=settings.max_steps)
+    """The target's world for a loaded policy: the world it was trained in with the target's changes."""
+    trained = trained_world(loaded.policy.config).replace(max_steps=settings.max_steps)
+    return target_condition(settings.target).world(trained)
 
 
 def _interrupt(strategy: str, round_index: int, stage: str) -> None:
@@ -123,7 +162,9 @@ def _stream_seeds(scenarios, run_index: int) -> list[int]:
 def visit_and_choose(
     settings: Settings, strategy: Strategy, loaded, scenarios, noise: dict, round_index: int, run_index: int
 ):
-    """Drive the round's roads as ``strategy`` says; the visited frames, the chosen ones and a summary."""
+    """Drive the round's roads as ``strategy`` says; the visited frames, the chosen ones and a summary. The
+    expert's burden (ThriftyDAgger's) is the steps it drove up to the last labelled state plus the states it
+    labelled (the round could have stopped at its last label)."""
 
     world = _world(loaded, settings)
     threshold = None
@@ -135,8 +176,9 @@ def visit_and_choose(
             threshold = threshold_for_rate(_validation_scores(settings, loaded)[strategy.score], settings.handover_rate)
             arm = HandoverArm(arm, strategy.score, threshold, settings.hold)
         visits = policy_visits(arm, scenarios, world, _stream_seeds(scenarios, run_index), strategy.score)
-    chosen = strategy.select(visits, settings.budget)
+    chosen = strategy.select(visits, settings.budget, (settings.seed, run_index, round_index))
     driving = np.array([v["expert_driving"] for v in visits], dtype=bool)
+    expert_steps = int(driving[: chosen[-1] + 1].sum()) if chosen else 0
     record = {
         "round": round_index,
         "strategy": strategy.name,
@@ -147,6 +189,8 @@ def visit_and_choose(
         "visited_expert_share": float(driving.mean()),
         "labels": len(chosen),
         "labels_expert_driving": int(driving[chosen].sum()),
+        "expert_steps": expert_steps,
+        "expert_burden": expert_steps + len(chosen),
     }
     return visits, chosen, record
 
@@ -157,21 +201,54 @@ def _validation_scores(settings: Settings, loaded) -> dict:
     return predict_frames(loaded, LeRobotDataset(repo_id=f"local/{root.name}", root=root), settings.mc_passes)
 
 
-def train_round(settings: Settings, previous: str, dataset: Path, output: Path, repo_id: str, seed: int) -> None:
-    """Continue training ``previous`` on ``dataset`` with lerobot-train, with the settings of its
-    ``train_config.json`` (those of the starting run) but ``steps`` and ``seed``; its output goes to
-    ``<output>.log``."""
+def base_recipe(run_checkpoint: str) -> dict:
+    """The starting run's lerobot-train config (its checkpoint's ``train_config.json``)."""
+    return json.loads((Path(run_checkpoint) / "train_config.json").read_text())
+
+
+def _learning_rate(recipe: dict) -> float:
+    """The learning rate lerobot-train uses with ``recipe``: the policy's preset or the optimizer's."""
+    return recipe["policy"]["optimizer_lr"] if recipe["use_policy_training_preset"] else recipe["optimizer"]["lr"]
+
+
+def training_plan(settings: Settings, recipe: dict, frames: int) -> dict:
+    """How a round trains on an aggregate of ``frames`` frames, from the base run's ``recipe``.
+
+    * ``from_scratch``: a fresh network with the base run's recipe (its steps, or ``steps``; at least one
+      pass over the aggregate: ``steps x batch >= frames``), learning rate and seed (so rounds differ by
+      their data only).
+    * ``warm_start``: the last checkpoint, a fresh optimizer at ``warm_start_lr``, ``warm_start_epochs``
+      passes over the aggregate (steps in proportion to the data; or ``steps``)."""
+    batch = recipe["batch_size"]
+    if settings.training == "from_scratch":
+        steps = max(settings.steps or recipe["steps"], math.ceil(frames / batch))
+        lr, init = _learning_rate(recipe), "fresh"
+    else:
+        steps = settings.steps or math.ceil(settings.warm_start_epochs * frames / batch)
+        lr, init = settings.warm_start_lr, "last checkpoint"
+    return {"mode": settings.training, "init": init, "steps": steps, "batch_size": batch, "lr": lr, "frames": frames}
+
+
+def train_round(plan: dict, previous: str, base: str, dataset: Path, output: Path, repo_id: str, seed: int) -> None:
+    """Train on ``dataset`` with lerobot-train as ``plan`` (:func:`training_plan`) says: from the base run's
+    ``train_config.json`` (``base``: its checkpoint), fresh, or from ``previous`` (``--policy.path``); its
+    output goes to ``<output>.log``."""
     staging = output.with_name(output.name + ".writing")
     shutil.rmtree(staging, ignore_errors=True)
+    recipe = base_recipe(base)
+    lr_flag = "--policy.optimizer_lr" if recipe["use_policy_training_preset"] else "--optimizer.lr"
+    start = [f"--policy.path={previous}"] if plan["init"] == "last checkpoint" else []
     command = [
         str(Path(sys.executable).parent / "lerobot-train"),
-        f"--config_path={Path(previous) / 'train_config.json'}",
-        f"--policy.path={previous}",
+        f"--config_path={Path(base) / 'train_config.json'}",
+        *start,
         f"--dataset.root={dataset.resolve()}",
         f"--dataset.repo_id={repo_id}",
         f"--output_dir={staging}",
-        f"--steps={settings.steps}",
-        f"--save_freq={settings.steps}",
+        f"--steps={plan['steps']}",
+        f"--save_freq={plan['steps']}",
+        f"--batch_size={plan['batch_size']}",
+        f"{lr_flag}={plan['lr']}",
         f"--seed={seed}",
     ]
     log = output.with_name(output.name + ".log")
@@ -187,23 +264,22 @@ def train_round(settings: Settings, previous: str, dataset: Path, output: Path, 
 
 
 def evaluate(settings: Settings, checkpoint: str, run_index: int) -> dict:
-    """Departures of the CARIL arm on the evaluation condition's scenarios (the same for every checkpoint)."""
+    """Departures of the CARIL arm on the target's evaluation scenarios (the same for every checkpoint)."""
 
     loaded = load_policy(checkpoint)
-    condition = CONDITIONS[settings.eval_condition]
-    scenarios = draw_scenarios(condition.suite, settings.eval_scenarios, settings.seed, "eval")
-    world = condition.world(_world(loaded, settings))
-    trials = run_trials(CarilArm(loaded, correction=True), scenarios, world, _stream_seeds(scenarios, run_index))
+    scenarios = evaluation_scenarios(settings)
+    trials = run_trials(
+        CarilArm(loaded, correction=True), scenarios, _world(loaded, settings), _stream_seeds(scenarios, run_index)
+    )
     departed = [bool(t.off_road) for t in trials]
     return {
         "checkpoint": checkpoint,
-        "condition": condition.name,
+        "condition": settings.target,
         "scenarios": [t.scenario.key for t in trials],
         "departed": departed,
         "departures": sum(departed),
         "n": len(departed),
         "departure_rate": sum(departed) / len(departed),
-        "ci95": wilson_interval(sum(departed), len(departed)),
     }
 
 
@@ -284,13 +360,19 @@ def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name:
         _interrupt(name, r, "labels")
     if not (here / "dataset").exists():
         record = read_round_record(here / "labels")
-        append(dataset_of(output, run[0], name, r - 1), here / "labels", here / "dataset", repo_id, record)
+        previous = dataset_of(output, run[0], name, r - 1)
+        append(previous, here / "labels", here / "dataset", repo_id, record | {"sampler": SAMPLER})
         _interrupt(name, r, "dataset")
     if not (here / "train").exists():
-        log(f"{what}: lerobot-train, {settings.steps} steps from the last checkpoint ...")
-        previous = checkpoint_of(output, run, name, r - 1)
-        seed = settings.seed + 1000 * run_index + r
-        train_round(settings, previous, here / "dataset", here / "train", repo_id, seed)
+        frames = json.loads((here / "dataset" / "meta" / "info.json").read_text())["total_frames"]
+        plan = training_plan(settings, base_recipe(run[1]), frames)
+        log(f"{what}: lerobot-train {settings.training}, {plan['steps']} steps on {frames} frames ...")
+        warm = settings.seed + 1000 * run_index + r
+        seed = base_recipe(run[1])["seed"] if settings.training == "from_scratch" else warm
+        _write_json(here / "training.json", plan | {"seed": seed, "sampler": SAMPLER})
+        train_round(
+            plan, checkpoint_of(output, run, name, r - 1), run[1], here / "dataset", here / "train", repo_id, seed
+        )
         _interrupt(name, r, "train")
     if not (here / "eval.json").exists():
         result = evaluate(settings, checkpoint_of(output, run, name, r), run_index)

@@ -13,14 +13,12 @@ from pathlib import Path
 from caril_policy.caril_metadata import read_caril_metadata, write_text_atomic
 from caril_policy.cli_support import StoppedError, UsageError
 from caril_policy.configuration_caril import CarilConfig
-from caril_policy.dagger.comparison import FIGURE, collect_results, findings, plot_curves, report
-from caril_policy.dagger.rounds import Settings, run_rounds
+from caril_policy.dagger.comparison import collect_results, findings, plot_curves, report
+from caril_policy.dagger.rounds import TRAINING, Settings, run_rounds, target_condition
 from caril_policy.dagger.strategies import parse_strategy
 from caril_policy.evaluation.checkpoints import training_dataset_root
-from caril_policy.evaluation.closed_loop.conditions import CONDITIONS
 from caril_policy.executor import Executor, connect, make_executor
 from caril_policy.json_values import to_jsonable
-from caril_policy.sim import DISTRIBUTIONS
 
 
 def _run(path: Path) -> tuple[str, Path]:
@@ -65,9 +63,11 @@ def build_settings(
     rounds: int,
     labels_per_round: int,
     scenarios_per_round: int,
-    steps_per_round: int,
-    distribution: str,
-    eval_condition: str,
+    steps_per_round: int | None,
+    target: str,
+    training: str,
+    warm_start_lr: float,
+    warm_start_epochs: float,
     eval_scenarios: int,
     handover_rate: float,
     handover_hold: int,
@@ -93,7 +93,7 @@ def build_settings(
         ("--rounds", rounds),
         ("--labels-per-round", labels_per_round),
         ("--scenarios-per-round", scenarios_per_round),
-        ("--steps-per-round", steps_per_round),
+        ("--steps-per-round", 1 if steps_per_round is None else steps_per_round),
         ("--eval-scenarios", eval_scenarios),
         ("--handover-hold", handover_hold),
         ("--max-steps", 1 if max_steps is None else max_steps),
@@ -104,13 +104,18 @@ def build_settings(
         raise UsageError(f"--mc-passes must be at least 2, got {mc_passes}")
     if not 0.0 < handover_rate < 1.0:
         raise UsageError(f"--handover-rate must be in (0, 1), got {handover_rate}")
-    if distribution not in DISTRIBUTIONS:
-        raise UsageError(f"unknown --distribution {distribution!r}; valid: {', '.join(DISTRIBUTIONS)}")
-    suites = [name for name, c in CONDITIONS.items() if c.suite != "paper"]
-    if eval_condition not in suites:
-        raise UsageError(f"unknown --eval-condition {eval_condition!r}; valid: {', '.join(suites)}")
+    try:
+        target_condition(target)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    if training not in TRAINING:
+        raise UsageError(f"unknown --training {training!r}; valid: {', '.join(TRAINING)}")
+    if not 0.0 < warm_start_lr < 1.0:
+        raise UsageError(f"--warm-start-lr must be in (0, 1), got {warm_start_lr}")
+    if warm_start_epochs <= 0:
+        raise UsageError(f"--warm-start-epochs must be positive, got {warm_start_epochs}")
     if any(s.driver == "handover" for s in parsed) and val_dataset is None:
-        raise UsageError("the confidence strategies need --val-dataset (their hand-over threshold)")
+        raise UsageError("the hg_dagger strategies need --val-dataset (their hand-over threshold)")
     dataset = dataset or training_dataset_root(str(runs[0][1]))
     if dataset is None:
         raise UsageError(f"{runs[0][1]}'s train_config.json names no dataset.root; pass --dataset")
@@ -136,9 +141,11 @@ def build_settings(
         rounds=rounds,
         budget=labels_per_round,
         scenarios_per_round=scenarios_per_round,
+        target=target,
+        training=training,
         steps=steps_per_round,
-        distribution=distribution,
-        eval_condition=eval_condition,
+        warm_start_lr=warm_start_lr,
+        warm_start_epochs=warm_start_epochs,
         eval_scenarios=eval_scenarios,
         handover_rate=handover_rate,
         hold=handover_hold,
@@ -204,8 +211,8 @@ def run_dagger(settings: Settings, noise: dict, output: Path, overwrite: bool, r
         ) from error
     results = collect_results(settings, output) | {"timing": _timing(output, resume, started)}
     write_text_atomic(output / "results.json", json.dumps(to_jsonable(results), indent=2))
-    plot_curves(results, output / FIGURE)
-    write_text_atomic(output / "report.md", report(results, FIGURE))
+    plot_curves(results, output)
+    write_text_atomic(output / "report.md", report(results))
     print("\n".join(findings(results)))
     print(f"report:  {output / 'report.md'}\nresults: {output / 'results.json'}")
     return 0

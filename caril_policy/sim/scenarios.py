@@ -4,9 +4,10 @@
 deterministically: a route of straights and arcs (turn count, directions, radii, arc angles, straight
 lengths) and a lane width drawn from the distribution's ranges, and the episode seed from which the
 env draws the spawn offset and the disturbance sequence at reset. The stream (:data:`STREAMS`) keeps
-recording (``"record"``), tuning (``"tune"``) and evaluation (``"eval"``) scenarios apart, so a test
-scenario is never a recorded one, and what is chosen by driving the tune stream (a correction rule, a
-threshold) is never chosen on the scenarios it is then evaluated on.
+recording (``"record"``), tuning (``"tune"``), data aggregation (``"adapt"``) and evaluation (``"eval"``)
+scenarios apart, so a test scenario is never a recorded one, what is chosen by driving the tune stream (a
+correction rule, a threshold) is never chosen on the scenarios it is then evaluated on, and the roads
+caril-dagger labels are never the ones it evaluates on.
 
 Distributions (uniform draws; S = straight [m], turns as (radius [m], arc [deg])):
 
@@ -102,7 +103,7 @@ STREAMS = {
     "record": "demonstrations (caril-collect)",
     "pilot": "the few episodes that choose the recording's steering range",
     "tune": "closed-loop choices made before the evaluation (caril-eval --scenario-stream tune)",
-    "dagger": "the roads caril-dagger's rounds drive (caril_policy.dagger.rounds)",
+    "adapt": "the target distribution's roads caril-dagger's rounds drive (caril_policy.dagger.rounds)",
     "eval": "the evaluation's scenarios",
 }
 

@@ -33,6 +33,16 @@ def _mirror_value(key: str, value: np.ndarray, mirrored_components: dict[str, tu
     return value
 
 
+def mirror_frame(frame: dict[str, Any], cameras: set[str], mirrored_components: dict[str, tuple[int, ...]]) -> dict:
+    """The horizontally mirrored copy of ``frame`` (as ``add_frame`` takes it): every camera image reversed
+    left-right and the signed components of ``mirrored_components`` negated (the steering label, so its class
+    mirrors too: :func:`caril_policy.steering.mirror_bin`). caril-prepare and caril-dagger both mirror with it."""
+    return {
+        key: np.ascontiguousarray(value[:, ::-1]) if key in cameras else _mirror_value(key, value, mirrored_components)
+        for key, value in frame.items()
+    }
+
+
 def _feature_value(spec: dict, value: Any) -> np.ndarray:
     array = np.asarray(value, dtype=np.dtype(spec["dtype"]))
     return array.reshape(tuple(spec["shape"]))
@@ -88,18 +98,20 @@ def write_split(
         source_rows = [row_of_index[int(columns["index"][i])] for i in selected]
         batch = rows[source_rows]
         task = plan["episode_tasks"][source_episode]
+        originals = []
+        for j in range(len(selected)):
+            frame: dict[str, Any] = {"task": task}
+            for key in cameras:
+                if key in videos:
+                    frame[key] = source[source_rows[j]][key].permute(1, 2, 0).numpy()
+                else:
+                    frame[key] = np.asarray(batch[key][j].convert("RGB"))
+            for key in value_keys:
+                frame[key] = _feature_value(features[key], batch[key][j])
+            originals.append(frame)
         for mirrored in (False, True) if flip else (False,):
-            for j, i in enumerate(selected):
-                frame: dict[str, Any] = {"task": task}
-                for key in cameras:
-                    if key in videos:
-                        image = source[source_rows[j]][key].permute(1, 2, 0).numpy()
-                    else:
-                        image = np.asarray(batch[key][j].convert("RGB"))
-                    frame[key] = np.ascontiguousarray(image[:, ::-1]) if mirrored else image
-                for key in value_keys:
-                    value = _feature_value(features[key], batch[key][j])
-                    frame[key] = _mirror_value(key, value, plan["mirrored_components"]) if mirrored else value
+            for original, i in zip(originals, selected, strict=True):
+                frame = mirror_frame(original, cameras, plan["mirrored_components"]) if mirrored else dict(original)
                 frame[SOURCE_EPISODE_KEY] = np.array([source_episode], dtype=np.int64)
                 frame[SOURCE_FRAME_KEY] = np.array([int(columns["frame_index"][i])], dtype=np.int64)
                 frame[SOURCE_FLIPPED_KEY] = np.array([mirrored], dtype=bool)

@@ -149,7 +149,9 @@ def primary_key(key: str) -> str:
     return key if (a, b) in PRIMARY_PAIRS else f"{b}__vs__{a}"
 
 
-def _adjust(members: list[dict], family_name: str) -> None:
+def adjust_family(members: list[dict], family_name: str) -> None:
+    """Add ``family`` and ``p_adjusted`` to each pair of one family (each with ``p_value`` and ``tested``):
+    the family's correction (:data:`FAMILIES`) over the tested pairs, 1 for the untested."""
     for member in members:
         member["family"] = family_name
         member["p_adjusted"] = 1.0  # untested: no test, nothing to adjust
@@ -182,7 +184,7 @@ def adjust_pairs(conditions: dict, primary: dict, axis_levels: set[str]) -> dict
             families["secondary"].append(pair)
     families["primary"] = [test for tests in primary.values() for test in tests.values()]
     for name, members in families.items():
-        _adjust(members, name)
+        adjust_family(members, name)
     for key, tests in primary.items():
         for name, test in tests.items():
             if name in conditions:  # the condition's pair itself, seen as a primary test

@@ -181,10 +181,15 @@ def plot_auroc(uncertainty: dict, path: Path) -> Path:
 
 
 def plot_departure_curves(
-    curves: dict[str, tuple[list[float], list[dict]]], xlabel: str, title: str, path: Path, dashed: tuple = ()
+    curves: dict[str, tuple[list[float], list[dict]]],
+    xlabel: str,
+    title: str,
+    path: Path,
+    dashed: tuple = (),
+    interval: str = "95% Wilson interval",
 ) -> Path:
-    """Departure rate with its 95% Wilson interval (each entry's ``departure_rate`` and ``ci95``) against
-    ``x``, one line per name of ``curves`` (name -> (x, entries)); the names in ``dashed`` dashed."""
+    """Departure rate with its ``interval`` (each entry's ``departure_rate`` and ``ci95``) against ``x``, one
+    line per name of ``curves`` (name -> (x, entries)); the names in ``dashed`` dashed."""
     fig = Figure(figsize=(5.5, 4))
     ax = fig.subplots()
     for name, (x, entries) in curves.items():
@@ -192,7 +197,7 @@ def plot_departure_curves(
         errors = np.abs(np.array([e["ci95"] for e in entries]).T - y)
         ax.errorbar(x, y, yerr=errors, marker="o", capsize=3, ls="--" if name in dashed else "-", label=name)
     ax.set_xlabel(xlabel)
-    ax.set_ylabel("departure rate (95% Wilson interval)")
+    ax.set_ylabel(f"departure rate ({interval})")
     ax.set_ylim(0, 1)
     ax.legend(fontsize=8)
     ax.set_title(title)
