@@ -18,12 +18,16 @@ DEMO_POINTS ?= 100
 DEMO_WORKERS ?= 2
 # Where caril-collect, caril-eval and caril-dagger run their jobs, e.g. "--executor ray --ray-address auto" (docs/ray.md).
 DEMO_EXECUTOR ?=
-# make dagger: data aggregation from the demo's training runs (bc, dagger and confidence strategies).
-DAGGER_STRATEGIES ?= bc,dagger,confidence:one_minus_max_p,confidence:mc_std
+# make dagger: data aggregation from the demo's training runs, deployed on DAGGER_TARGET (docs/data-aggregation.md).
+# warm_start: from_scratch retrains 1500 steps per round (~80 s alone, ~5 min under load), too slow for 30 rounds.
+DAGGER_STRATEGIES ?= bc,dagger,hg_dagger:one_minus_max_p,confidence:one_minus_max_p,random
+DAGGER_TARGET ?= held_out
+DAGGER_TRAINING ?= warm_start
 DAGGER_ROUNDS ?= 2
 DAGGER_LABELS ?= 500
 DAGGER_ROADS ?= 8
-DAGGER_STEPS ?= 300
+# Training steps per round; empty: the training mode's rule (from_scratch: the base run's; warm_start: 2 passes).
+DAGGER_STEPS ?=
 RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
 # With DEMO_REGRESSION_ONLY=1: a second training configuration (classification loss weight 0) per seed.
 # With ACT_STEPS > 0: LeRobot's ACT (configs/train_act.json) trained per seed for ACT_STEPS steps, the arm "act";
@@ -106,14 +110,17 @@ demo: $(STAMP)
 	@echo "report:  $(DEMO_DIR)/eval/report.md"
 	@echo "results: $(DEMO_DIR)/eval/results.json"
 
-# Confidence-triggered data aggregation against behaviour cloning and DAgger at equal expert labels, from
-# every training run of $(DEMO_DIR) (run make demo first), evaluated on DEMO_SCENARIOS held-out roads each.
+# Data aggregation on the target roads: bc, DAgger, HG-DAgger, confidence-chosen and random labels at equal
+# expert labels, from every training run of $(DEMO_DIR) (run make demo first), evaluated on DEMO_SCENARIOS of
+# the target's evaluation scenarios each.
 dagger: $(STAMP)
 	$(BIN)/caril-dagger $(foreach run,$(RUN_SEEDS),--checkpoint $(DEMO_DIR)/train/seed_$(run)) \
 		--dataset $(DEMO_DIR)/prepared/train \
 		--val-dataset $(DEMO_DIR)/val --output $(DEMO_DIR)/dagger --strategies $(DAGGER_STRATEGIES) \
+		--target $(DAGGER_TARGET) --training $(DAGGER_TRAINING) \
 		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
-		--steps-per-round $(DAGGER_STEPS) --eval-scenarios $(DEMO_SCENARIOS) --overwrite $(DEMO_EXECUTOR)
+		$(if $(DAGGER_STEPS),--steps-per-round $(DAGGER_STEPS)) --eval-scenarios $(DEMO_SCENARIOS) --overwrite \
+		$(DEMO_EXECUTOR)
 
 # The bigger experiment (5 runs, every shift axis with 50 scenarios per level, every arm, the regression_only
 # configuration).
@@ -127,7 +134,7 @@ experiment:
 
 # Its data aggregation comparison, from all 5 runs of make experiment.
 experiment-dagger:
-	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=3 DAGGER_STEPS=600
+	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=3
 
 # Regenerate the README's headline results and docs/results/ from the demo's and the experiment's outputs
 # (copied into their committed records docs/results/<run>/), or from those records alone.
