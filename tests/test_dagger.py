@@ -196,20 +196,20 @@ def test_rounds_never_drive_a_road_of_the_targets_evaluation():
     assert held_out == CONDITIONS["held_out"].scenarios(30, 0, "town_b", 1)
 
 
-def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained, compared, tmp_path):
+def test_a_resumed_round_writes_the_same_dataset_as_an_uninterrupted_one(trained, compared, tmp_path, capsys):
     output = tmp_path / "resumed"
     args = dagger_args(trained, output, CONFIDENCE)
     killed = run("caril-dagger", *args, env={**os.environ, TEST_INTERRUPT_ENV: f"{CONFIDENCE}:1:labels"}, check=False)
     assert killed.returncode == -9
     round_dir = output / "train" / "confidence_one_minus_max_p" / "round_1"
     assert (round_dir / "labels").is_dir() and not (round_dir / "dataset").exists()
-    refused = run("caril-dagger", *args, check=False)
-    assert refused.returncode == 2 and "--resume" in refused.stderr
-    changed = run("caril-dagger", *args, "--resume", "--labels-per-round", 5, check=False)
-    assert changed.returncode == 2 and "other settings" in changed.stderr and "budget" in changed.stderr
+    for extra, message in (((), "--resume"), (("--resume", "--labels-per-round", "5"), "other settings (budget")):
+        with pytest.raises(SystemExit) as refused:  # refused in-process: the same parser, no interpreter start
+            dagger_cli.main([*map(str, args), *extra])
+        assert refused.value.code == 2 and message in capsys.readouterr().err
     run("caril-dagger", *args, "--resume")
     first = json.loads((output / "results.json").read_text())["timing"]
-    run("caril-dagger", *args, "--resume")  # nothing left to do: the results again, the time added
+    assert dagger_cli.main([*map(str, args), "--resume"]) == 0  # nothing left to do: the results, the time added
     again = json.loads((output / "results.json").read_text())["timing"]
     # A resume with nothing left to do takes less than the 0.1 s the seconds are rounded to (its imports come
     # before the clock starts), so the seconds may stay the same; the invocation is counted.
