@@ -195,6 +195,8 @@ def _pair_line(a: str, b: str, pair: dict, last: dict) -> str:
 def _winner(results: dict, last: dict) -> str:
     """Which strategy departs least at the last round, and whether that is significant against every other."""
     best = min(last, key=lambda name: last[name]["departure_rate"])
+    if len(last) < 2:
+        return f"one strategy only ({best}): nothing to compare it with"
     beaten, not_beaten = [], []
     for key, pair in results["paired"].items():
         a, b = key.split("__vs__")
@@ -218,11 +220,12 @@ def describe(results: dict) -> str:
         if target["name"] == "training_distribution"
         else f"deployment on `{target['target']}`"
     )
-    how = (
-        f"{training['mode']} (batch {training['batch_size']}"
-        + (f", lr {training['lr']:g}, {training['epochs']:g} passes" if training["mode"] == "warm_start" else "")
-        + ")"
-    )
+    if training["mode"] == "warm_start":
+        how = f"warm_start (from the last checkpoint, lr {training['lr']:g}, {training['epochs']:g} passes"
+    else:
+        steps = training["steps_per_round"] or training["base_steps"]
+        how = f"from_scratch (a fresh network, the base run's recipe: {steps} steps or one pass if more"
+    how += f", batch {training['batch_size']})"
     return (
         f"Setting: {where} ({target['description']}); {settings['rounds']} round(s) of "
         f"{settings['scenarios_per_round']} roads of its adapt stream with at most {settings['budget']} expert labels "
