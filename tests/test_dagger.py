@@ -59,7 +59,7 @@ def trained(tmp_path_factory) -> Path:
     run(
         "lerobot-train", f"--config_path={ROOT / 'configs' / 'train_quickstart.json'}",
         f"--dataset.root={work / 'prepared' / 'train'}", f"--output_dir={work / 'train'}",
-        "--steps=4", "--save_freq=4", "--batch_size=16", "--log_freq=2",
+        "--steps=4", "--save_freq=4", "--batch_size=64", "--log_freq=2",
     )  # fmt: skip
     return work
 
