@@ -9,7 +9,11 @@ DEMO_STEPS ?= 1500
 DEMO_RUNS ?= 3
 DEMO_SCENARIOS ?= 20
 DEMO_CHECKPOINTS ?= last
-DEMO_ARMS ?= caril,regression,classification_only,expert,caril_disagreement,caril_blend,caril_learned_gate,oracle_gate
+DEMO_ARMS ?= caril,regression,classification_only,expert,caril_improved,oracle_gate
+# The improved correction (arm caril_improved) is the candidate rule that departs least on the tune stream: DEMO_TUNE_ARMS
+# drive DEMO_TUNE_SCENARIOS tune scenarios per condition (DEMO_CONDITIONS but the paper's fixed routes) first.
+DEMO_TUNE_ARMS ?= caril_disagreement,caril_blend,caril_learned_gate
+DEMO_TUNE_SCENARIOS ?= 10
 # Conditions: named ones and shift axes (every level of the axis, level 0 = nominal), docs/evaluation.md.
 DEMO_CONDITIONS ?= curvature,disturbed,held_out,paper
 DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
@@ -25,6 +29,9 @@ DAGGER_LABELS ?= 500
 DAGGER_ROADS ?= 8
 DAGGER_STEPS ?= 300
 RUN_SEEDS = $(shell seq 1 $(DEMO_RUNS))
+comma := ,
+TUNE_CONDITIONS = $(subst $() ,$(comma),$(filter-out paper,$(subst $(comma), ,$(DEMO_CONDITIONS))))
+TRAIN_DIRS = $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run))
 # With DEMO_REGRESSION_ONLY=1: a second training configuration (classification loss weight 0) per seed.
 # With ACT_STEPS > 0: LeRobot's ACT (configs/train_act.json) trained per seed for ACT_STEPS steps, the arm "act";
 # its training seconds go to timing.json as "train_act" (inside "train").
@@ -61,7 +68,8 @@ system-deps:
 	else echo "note: install FFmpeg's shared libraries (Debian: apt-get install ffmpeg) for torchcodec"; fi
 
 # The whole experiment on local defaults: record random roads, prepare, train DEMO_RUNS seeds (LeRobot's
-# trainer), evaluate every arm on DEMO_SCENARIOS scenarios per condition, report. Stage times go to
+# trainer), choose the improved correction on the tune stream, evaluate every arm on DEMO_SCENARIOS scenarios per
+# condition, report. Stage times go to
 # $(DEMO_DIR)/timing.json. The bigger version: make experiment. The steering range is fixed at 30 deg (the
 # automatic choice for the training roads is 20 deg, too little for the held-out roads' 14 m curves).
 demo: $(STAMP)
@@ -93,15 +101,19 @@ demo: $(STAMP)
 		fi; \
 	done \
 	&& t3=$$(date +%s) \
-	&& $(BIN)/caril-eval $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run)) \
+	&& $(BIN)/caril-eval $(TRAIN_DIRS) --val-dataset $(DEMO_DIR)/val --scenario-stream tune --arms $(DEMO_TUNE_ARMS) \
+		--conditions $(TUNE_CONDITIONS) --scenarios $(DEMO_TUNE_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) \
+		--n-points $(DEMO_POINTS) --workers $(DEMO_WORKERS) --output $(DEMO_DIR)/tune --overwrite $(DEMO_EXECUTOR) \
+	&& t4=$$(date +%s) \
+	&& $(BIN)/caril-eval $(TRAIN_DIRS) --improved-correction $(DEMO_DIR)/tune/results.json \
 		--val-dataset $(DEMO_DIR)/val --offline-set held_out=$(DEMO_DIR)/shifted_held_out \
 		--offline-set dusk=$(DEMO_DIR)/shifted_dusk --arms $(DEMO_ARMS) $(DEMO_HANDOVER) $(REGRESSION_ONLY_EVAL) $(ACT_EVAL) \
 		--conditions $(DEMO_CONDITIONS) --scenarios $(DEMO_SCENARIOS) --checkpoints $(DEMO_CHECKPOINTS) \
 		--n-points $(DEMO_POINTS) \
 		--workers $(DEMO_WORKERS) --output $(DEMO_DIR)/eval --overwrite $(DEMO_EXECUTOR) \
-	&& t4=$$(date +%s) \
-	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "train_act": %s, "evaluate": %s, "total": %s}\n' \
-		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$act $$((t4-t3)) $$((t4-t0)) \
+	&& t5=$$(date +%s) \
+	&& printf '{"install": %s, "collect": %s, "prepare": %s, "train": %s, "train_act": %s, "tune": %s, "evaluate": %s, "total": %s}\n' \
+		"$$(grep -hs . $(STAMP) || echo null)" $$((t1-t0)) $$((t2-t1)) $$((t3-t2)) $$act $$((t4-t3)) $$((t5-t4)) $$((t5-t0)) \
 		> $(DEMO_DIR)/timing.json
 	@echo "report:  $(DEMO_DIR)/eval/report.md"
 	@echo "results: $(DEMO_DIR)/eval/results.json"
@@ -121,7 +133,7 @@ EXPERIMENT_CONDITIONS ?= curvature,lane_width,disturbance,lighting,blur,noise,oc
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=50 \
 		DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) \
-		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),caril_expected,caril_calibrated,mc_dropout,ensemble,regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
+		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),caril_disagreement,caril_blend,caril_learned_gate,caril_expected,caril_calibrated,mc_dropout,ensemble,regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
 		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
 		--handover-rates 0.05,0.2"
 

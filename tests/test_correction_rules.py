@@ -4,6 +4,7 @@ setting that carries them in a checkpoint, and one rule's way from one ARMS entr
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -21,8 +22,9 @@ from caril_policy.correction import (
 )
 from caril_policy.correction_fit import MIN_FRAMES, fit_disagreement_threshold, fit_gate
 from caril_policy.evaluation import cli as eval_cli
+from caril_policy.evaluation.analysis.improved_choice import CANDIDATES
 from caril_policy.evaluation.analysis.statistics import adjust_pairs
-from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES
+from caril_policy.evaluation.closed_loop.arm_names import ARM_NAMES, IMPROVED
 from caril_policy.evaluation.closed_loop.arms import ARMS, ArmContext, LoadedPolicy
 from caril_policy.evaluation.closed_loop.rollout import run_trials
 from caril_policy.evaluation.offline import calibrate
@@ -206,31 +208,83 @@ def pilotnet_loaded() -> LoadedPolicy:
     return LoadedPolicy("untrained", policy, preprocessor, postprocessor)
 
 
-def test_a_rule_as_one_arms_entry_reaches_results_and_report(tmp_path, steering_dataset):
-    """caril-eval on a saved tiny checkpoint: every new arm is in results.json (arms, conditions, primary
-    comparisons) and in report.md."""
-    checkpoint = _save(*_mild_policy(), tmp_path / "pretrained_model")
-    arms = ("caril", "classification_only", *NEW_ARMS)
-    dataset = str(steering_dataset.root)
+def _eval(checkpoint, dataset: str, output, arms, *extra) -> dict:
     code = eval_cli.main(
         [
             *("--checkpoint", str(checkpoint), "--test-dataset", dataset, "--val-dataset", dataset),
             *("--arms", ",".join(arms), "--conditions", "nominal", "--scenarios", "2", "--mc-passes", "2"),
-            *("--workers", "1", "--output", str(tmp_path / "eval")),
+            *("--workers", "1", "--output", str(output), *extra),
         ]
     )
     assert code in (0, None)
-    results = json.loads((tmp_path / "eval" / "results.json").read_text())
-    report = (tmp_path / "eval" / "report.md").read_text()
+    return json.loads((output / "results.json").read_text())
+
+
+def test_rules_reach_results_and_report_and_the_tune_streams_choice_is_the_improved_arm(tmp_path, steering_dataset):
+    """caril-eval on a saved tiny checkpoint, first on the tune stream: every new arm is in results.json and
+    report.md, and the candidates' choice is recorded; then on the evaluation stream with that choice: the
+    caril_improved arm drives exactly the chosen rule and is in the primary comparisons."""
+    checkpoint = _save(*_mild_policy(), tmp_path / "pretrained_model")
+    arms, dataset = ("caril", "classification_only", *NEW_ARMS), str(steering_dataset.root)
+    results = _eval(checkpoint, dataset, tmp_path / "tune", arms, "--scenario-stream", "tune")
+    report = (tmp_path / "tune" / "report.md").read_text()
     for arm in NEW_ARMS:
         assert arm in results["arms"] and arm in results["conditions"]["nominal"]["arms"] and arm in report
     paired = results["conditions"]["nominal"]["paired"]
     named = {f"{other}__vs__{rule}" for rule in NEW_ARMS for other in ("caril", "classification_only")}
     assert named <= set(paired) and all(paired[key]["family"] == "secondary" for key in named)
     assert set(results["primary"]) == {"caril__vs__classification_only"}  # no regression arm ran
-    assert results["setup"]["scenario_stream"] == "eval"
+    assert results["setup"]["scenario_stream"] == "tune"
     explained = results["explain"]["nominal"]  # a condition outside every axis
     assert all(explained[arm]["n_steps"] > 0 for arm in arms) and "## Why one head does better" in report
+    choice = results["improved_correction"]
+    assert set(choice["candidates"]) == set(CANDIDATES) and choice["conditions"] == ["nominal"]
+    rank = {arm: (c["departure_rate"], c["mean_abs_action_error"]) for arm, c in choice["candidates"].items()}
+    assert rank[choice["chosen"]] == min(rank.values()) and f"chooses **{choice['chosen']}**" in report
+
+    chosen = choice["chosen"]
+    evaluated = _eval(
+        checkpoint,
+        dataset,
+        tmp_path / "eval",
+        ("caril", "classification_only", IMPROVED, chosen),
+        "--improved-correction",
+        str(tmp_path / "tune" / "results.json"),
+    )
+    trials = pd.read_csv(tmp_path / "eval" / "trials.csv").set_index(["arm", "scenario"])
+    for column in ("departure", "frechet", "steps", "final_x"):  # the same rule: the same drive
+        assert trials.loc[IMPROVED, column].tolist() == trials.loc[chosen, column].tolist()
+    assert evaluated["improved_correction"]["chosen"] == chosen and evaluated["setup"]["scenario_stream"] == "eval"
+    assert {f"{IMPROVED}__vs__caril", f"{IMPROVED}__vs__classification_only"} <= set(evaluated["primary"])
+    assert evaluated["primary"][f"{IMPROVED}__vs__caril"]["nominal"]["family"] == "primary"
+    assert "Does the improved correction beat both heads" in (tmp_path / "eval" / "report.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("arms", "choice", "message"),
+    [
+        ("caril_improved", None, "needs --improved-correction"),
+        ("caril", "tune", "add caril_improved to --arms"),
+        ("caril_improved", "eval", "must come from a caril-eval --scenario-stream tune run"),
+        ("caril_improved", "other", "the choice was made with the checkpoints"),
+        ("caril_improved", "missing", "not a readable caril-eval results.json"),
+    ],
+)
+def test_caril_eval_refuses_an_improved_correction_it_cannot_trust(tmp_path, capsys, arms, choice, message):
+    checkpoint = _save(*_mild_policy(), tmp_path / "pretrained_model")
+    runs = {"pretrained_model": {"final": str(checkpoint)}}
+    setups = {"tune": ("tune", runs), "eval": ("eval", runs), "other": ("tune", {"x": {"final": "elsewhere"}})}
+    args = ["--checkpoint", str(checkpoint), "--arms", arms, "--output", str(tmp_path / "eval")]
+    if choice is not None:
+        path = tmp_path / "tune.json"
+        if choice in setups:
+            stream, used = setups[choice]
+            setup = {"scenario_stream": stream, "runs": used}
+            path.write_text(json.dumps({"setup": setup, "improved_correction": {"chosen": "caril_blend"}}))
+        args += ["--improved-correction", str(path)]
+    with pytest.raises(SystemExit) as exit_info:
+        eval_cli.main(args)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_a_primary_pair_held_in_the_other_order_is_reported_in_the_named_order():

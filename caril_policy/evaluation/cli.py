@@ -96,6 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument(
         "--arms", default=",".join(DEFAULT_ARMS), help=f"comma-separated, from {list(ARM_NAMES)} (default: %(default)s)"
     )
+    source.add_argument(
+        "--improved-correction",
+        type=Path,
+        metavar="TUNE_RESULTS",
+        help="results.json of a caril-eval --scenario-stream tune run with the candidate rules among its arms: "
+        "the rule it chose is the arm caril_improved (docs/evaluation.md)",
+    )
     world = parser.add_argument_group("the test scenarios")
     world.add_argument(
         "--conditions",

@@ -9,8 +9,9 @@ from pathlib import Path
 
 from caril_policy.cli_support import UsageError
 from caril_policy.configuration_caril import CarilConfig
+from caril_policy.evaluation.analysis.improved_choice import read_choice
 from caril_policy.evaluation.checkpoints import train_dir_checkpoints, trained_world, training_dataset_root
-from caril_policy.evaluation.closed_loop.arm_names import HANDOVER, handover_name
+from caril_policy.evaluation.closed_loop.arm_names import HANDOVER, IMPROVED, handover_name
 from caril_policy.evaluation.closed_loop.arms import ARMS, check_arms
 from caril_policy.evaluation.closed_loop.conditions import check_conditions
 from caril_policy.evaluation.closed_loop.experiment import Protocol
@@ -39,6 +40,7 @@ class EvalPlan:
     executor: Executor  # where the closed-loop jobs run: the local pool or Ray
     output: Path
     policies: dict[str, dict[str, str]] = field(default_factory=dict)  # --policy NAME -> run -> pretrained_model
+    improved: dict | None = None  # the improved correction's choice on the tune stream (--improved-correction)
 
     @property
     def labels(self) -> list[str]:
@@ -89,6 +91,7 @@ def build_plan(
     handover_hold: int,
     handover_conditions: str,
     arms: str,
+    improved_correction: Path | None,
     conditions: str,
     scenarios: int,
     town: str,
@@ -149,11 +152,13 @@ def build_plan(
     baselines = _baseline_runs(regression_only_dir, checkpoints, runs)
     lerobot_runs = policy_runs(policies, list(runs))
     sets = _offline_sets(offline_set)
-    for arm in checked_arms:
+    improved = _improved_choice(improved_correction, runs, [arm.name for arm in checked_arms])
+    for arm in checked_arms + ([ARMS[improved["chosen"]]] if improved else []):
         missing = {
             "validation": val_dataset is None,
             "ensemble": len(runs) < 2,
             "regression_only": not baselines,
+            "improved": improved is None,
         }.get(arm.needs, False)
         if missing:
             raise UsageError(
@@ -162,6 +167,8 @@ def build_plan(
                     "validation": "--val-dataset",
                     "ensemble": "at least two training runs",
                     "regression_only": "--regression-only-dir",
+                    "improved": "--improved-correction TUNE_RESULTS (a caril-eval --scenario-stream tune run's "
+                    "results.json with the candidate rules among its arms)",
                 }[arm.needs]
             )
     paths = [path for run_checkpoints in runs.values() for path in run_checkpoints.values()]
@@ -212,7 +219,20 @@ def build_plan(
         executor=checked_executor,
         output=output,
         policies=lerobot_runs,
+        improved=improved,
     )
+
+
+def _improved_choice(path: Path | None, runs: dict, arms: list[str]) -> dict | None:
+    """The tune run's choice of the improved correction for the ``caril_improved`` arm (``None`` without it)."""
+    if path is None:
+        return None
+    if IMPROVED not in arms:
+        raise UsageError(f"--improved-correction is the choice the {IMPROVED} arm drives: add {IMPROVED} to --arms")
+    try:
+        return read_choice(path, runs)
+    except ValueError as error:
+        raise UsageError(str(error)) from error
 
 
 def check_same_steering_scale(configs: dict) -> None:

@@ -1,12 +1,14 @@
 """Stage 5 of caril-eval, statistics: each checkpoint's results: the offline quality, the closed-loop
 failure prediction, per condition every arm with intervals and the compared pairs, per shift axis its levels and
-summaries, the primary comparisons (every p-value multiplicity-adjusted), and the explanation of the heads'
-errors against the expert (:mod:`~caril_policy.evaluation.analysis.explain`)."""
+summaries, the primary comparisons (every p-value multiplicity-adjusted), the explanation of the heads'
+errors against the expert (:mod:`~caril_policy.evaluation.analysis.explain`), and on the tune stream the choice
+of the improved correction (:mod:`~caril_policy.evaluation.analysis.improved_choice`)."""
 
 import pandas as pd
 
 from caril_policy.evaluation.analysis.axes import axes_results
 from caril_policy.evaluation.analysis.explain import explain
+from caril_policy.evaluation.analysis.improved_choice import choose
 from caril_policy.evaluation.analysis.statistics import adjust_pairs
 from caril_policy.evaluation.closed_loop.arm_names import SHARED_RUN, policy_arms
 from caril_policy.evaluation.closed_loop.experiment import condition_results
@@ -43,3 +45,5 @@ def analyse(evaluation: Evaluation) -> None:
             "axes": axes,
             "primary": primary,
         }
+        if protocol.stream == "tune":
+            checkpoint.results["improved_correction"] = choose(frame, steps, protocol.scenarios)

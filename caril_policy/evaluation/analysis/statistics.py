@@ -25,15 +25,24 @@ import pandas as pd
 from scipy import stats
 from statsmodels.stats.multitest import multipletests
 
+from caril_policy.evaluation.closed_loop.arm_names import IMPROVED
+
 CONFIDENCE = 0.95
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20260101
 # The comparisons the experiment is for, named before it runs: the correction against the regression it
-# corrects (paper), and against the classification head alone. The rules beyond Algorithm 1 (caril_disagreement,
-# caril_blend, caril_learned_gate) stay secondary until one of them is chosen, on the tune stream, as the
-# improved correction (issue 17): naming all three primary would spend the family's power on candidates.
-# Every other pair is secondary; the oracle gate is an upper bound.
-PRIMARY_PAIRS = (("caril", "regression"), ("caril", "classification_only"))
+# corrects (paper), against the classification head alone, and the improved correction (caril_improved: the rule
+# beyond Algorithm 1 chosen on the tune stream before the evaluation, analysis.improved_choice) against both. The
+# candidates themselves (caril_disagreement, caril_blend, caril_learned_gate) are secondary: naming all three
+# primary would spend the family's power on candidates. Every other pair is secondary; the oracle gate is an upper
+# bound.
+PRIMARY_PAIRS = (
+    ("caril", "regression"),
+    ("caril", "classification_only"),
+    (IMPROVED, "caril"),
+    (IMPROVED, "classification_only"),
+)
+ALPHA = 0.05  # "significant": the adjusted p below it
 FAMILIES = {"primary": "holm", "secondary": "fdr_bh"}  # statsmodels' multipletests methods
 CORRECTIONS = {"holm": "Holm", "fdr_bh": "Benjamini-Hochberg"}
 
@@ -135,6 +144,12 @@ def t_interval(values: list[float], confidence: float = CONFIDENCE) -> list[floa
         return [float(values.mean())] * 2
     low, high = stats.t.interval(confidence, len(values) - 1, loc=values.mean(), scale=stats.sem(values))
     return [float(low), float(high)]
+
+
+def significant(pair: dict) -> bool:
+    """The words' rule: the run-aware p adjusted within its family (McNemar's, in results without one) is below
+    :data:`ALPHA`."""
+    return pair.get("p_adjusted", pair.get("mcnemar_p")) < ALPHA
 
 
 def is_primary(a: str, b: str) -> bool:

@@ -15,12 +15,14 @@ ARM_NAMES = (
     "caril_disagreement",
     "caril_blend",
     "caril_learned_gate",
+    "caril_improved",
     "oracle_gate",
     "mc_dropout",
     "ensemble",
     "expert",
     "regression_only",
 )
+IMPROVED = "caril_improved"  # the rule chosen on the tune stream (evaluation.analysis.improved_choice)
 EXPERT = "expert"  # the world's own controller: the ceiling, driven once for all runs
 DEFAULT_ARMS = ("caril", "caril_expected", "regression")
 # Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.

@@ -31,6 +31,7 @@ from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-e
     EXPERT,
     HANDOVER,
     HANDOVER_SCORES,
+    IMPROVED,
     MC_PASSES,
     SHARED_RUN,
     handover_name,
@@ -96,6 +97,7 @@ class ArmContext:
     validation: dict[str, np.ndarray] | None = None  # each score on the validation frames (hand-over thresholds)
     hold: int = DEFAULT_HOLD  # hand-over hold time [steps]
     policies: dict[str, LoadedLerobotPolicy] = field(default_factory=dict)  # --policy NAME -> this run's policy
+    improved: str | None = None  # the candidate arm chosen as the improved correction on the tune stream
 
 
 class Arm(Protocol):
@@ -303,6 +305,12 @@ def _fitted_rule(context: ArmContext, name: str) -> CorrectionRule:
     return CorrectionRule(name, gate=fit_gate(context.validation, edges, temperature))
 
 
+def _improved(context: ArmContext) -> Arm:
+    if context.improved is None:
+        raise ValueError(f"the {IMPROVED} arm drives the rule chosen on the tune stream (pass --improved-correction)")
+    return ARMS[context.improved].build(context)
+
+
 ARMS: dict[str, ArmSpec] = {
     spec.name: spec
     for spec in (
@@ -350,6 +358,13 @@ ARMS: dict[str, ArmSpec] = {
             "expects closer to the label",
             lambda c: CarilArm(c.loaded, True, rule=_fitted_rule(c, "learned_gate"), mc_passes=c.mc_passes),
             needs="validation",
+        ),
+        ArmSpec(
+            IMPROVED,
+            "the improved correction: the rule beyond Algorithm 1 chosen on the tune stream before this evaluation "
+            "(--improved-correction; which one and how: results' improved_correction)",
+            _improved,
+            needs="improved",
         ),
         ArmSpec(
             "oracle_gate",

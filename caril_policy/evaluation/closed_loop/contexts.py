@@ -30,10 +30,11 @@ def build_contexts(evaluation: Evaluation) -> None:
                 validation=validation_scores[run] if validation_scores else None,
                 hold=plan.handover_hold,
                 policies=checkpoint.policies.get(run, {}),
+                improved=plan.improved["chosen"] if plan.improved else None,
             )
             for run, policy in loaded.items()
         }
         for context in checkpoint.contexts.values():
             for spec in map(arm_spec, plan.protocol.arms):
-                if spec.needs == "validation":
+                if spec.needs in ("validation", "improved"):
                     spec.build(context)

@@ -55,7 +55,11 @@ def _minutes(seconds: float) -> str:
 def _timing(timing: dict | None) -> str:
     if not timing:
         return ""
-    stages = ", ".join(f"{stage} {_minutes(timing[stage])}" for stage in ("collect", "prepare", "train", "evaluate"))
+    stages = ", ".join(
+        f"{stage} {_minutes(timing[stage])}"
+        for stage in ("collect", "prepare", "train", "tune", "evaluate")
+        if stage in timing
+    )
     if timing.get("train_act"):
         stages += f"; of the training, LeRobot's ACT {_minutes(timing['train_act'])}"
     install = (

@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
+from caril_policy.evaluation.analysis.statistics import ALPHA, CORRECTIONS, FAMILIES, PRIMARY_PAIRS, significant
 from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover, policy_arms
 from caril_policy.evaluation.reporting.axes_section import axes_section
 from caril_policy.evaluation.reporting.cells import interval, number, points, rate_cell
 from caril_policy.evaluation.reporting.explain_section import explain_section
+from caril_policy.evaluation.reporting.improved_section import improved_lines
 
 SHAPE_LABELS = {"frechet": "Fréchet [m]", "dtw": "DTW [m]", "area": "ABC [m²]", "curve_length": "CL"}
-ALPHA = 0.05
 
 
 def departures_table(conditions: dict, arms: list[str]) -> list[str]:
@@ -34,12 +34,6 @@ def _pairs(conditions: dict, first: str | None = None):
         for key, pair in condition["paired"].items():
             if "__vs__" in key and (first is None or key.split("__vs__")[0] == first):
                 yield name, *key.split("__vs__"), pair
-
-
-def significant(pair: dict) -> bool:
-    """The report's rule: the run-aware p adjusted within its family (McNemar's, in results without one) is
-    below ALPHA."""
-    return pair.get("p_adjusted", pair.get("mcnemar_p")) < ALPHA
 
 
 def _no_discordant(pair: dict) -> bool:
@@ -167,13 +161,15 @@ def confidence_line(uncertainty: dict) -> str | None:
 
 
 def summary(results: dict) -> list[str]:
-    """The answer first (at most ~10 lines): the primary comparisons, the best and worst arm per
-    condition, the paper's confidence as an error detector, and the rule behind "significant"."""
+    """The answer first (at most ~10 lines): the primary comparisons, the improved correction's choice and
+    verdict, the best and worst arm per condition, the paper's confidence as an error detector, and the rule
+    behind "significant"."""
     conditions, arms = results["conditions"], list(results["arms"])
     setup = results["setup"]
     confidence = confidence_line(results["uncertainty"])
     return [
         *primary_findings(results),
+        *improved_lines(results),
         extremes_line(conditions, arms),
         *([confidence] if confidence else []),
         f"- {setup['n_training_runs']} training run(s) x {setup['scenarios_per_condition']} scenarios per condition, "

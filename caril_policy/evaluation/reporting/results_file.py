@@ -61,6 +61,8 @@ def write_results(evaluation: Evaluation) -> None:
         "axes": final["axes"],
         "primary": final["primary"],
         "explain": final["explain"],
+        # the tune stream's choice of the improved correction: made by this run, or (evaluation) the one it drove
+        "improved_correction": plan.improved or final.get("improved_correction"),
         "checkpoints": checkpoints,
     }
     (output / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False) + "\n")
