@@ -16,11 +16,9 @@ import pytest
 from caril_policy import cli_support
 from caril_policy.data.prepare import cli as prepare
 from caril_policy.evaluation import cli as eval_cli
-from caril_policy.evaluation import pipeline as eval_pipeline
 from caril_policy.evaluation.closed_loop.arms import ARMS, ArmSpec
 from caril_policy.evaluation.closed_loop.conditions import AXES, Axis
 from caril_policy.evaluation.closed_loop.rollout import STEP_COLUMNS
-from caril_policy.evaluation.pipeline import STAGES
 from caril_policy.evaluation.reporting import readme as readme_cli
 
 BIN = Path(sys.executable).parent
@@ -214,25 +212,6 @@ def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
         scenarios = condition.groupby("arm")["scenario"].apply(lambda s: sorted(set(s)))
         assert all(s == scenarios["caril"] for s in scenarios)
     assert (trials.groupby(["scenario", "run", "checkpoint"])["seed"].nunique() == 1).all()
-
-
-def test_the_same_inputs_give_a_byte_identical_results_json_with_any_number_of_workers(pipeline, tmp_path, monkeypatch):
-    """... and the command line enters each stage of the pipeline once, in order, on the way to results.json."""
-    entered = []
-
-    def entering(stage):
-        def run(evaluation):
-            entered.append(stage.__name__)
-            stage(evaluation)
-
-        return run
-
-    monkeypatch.setattr(eval_pipeline, "STAGES", tuple(entering(stage) for stage in eval_pipeline.STAGES))
-    again = tmp_path / "again"
-    eval_cli.main([*eval_args(pipeline.parent, again), "--checkpoints", "first,last", "--workers", "2"])
-    assert entered == [stage.__name__ for stage in STAGES]
-    assert (again / "results.json").read_bytes() == (pipeline / "results.json").read_bytes()
-    assert (again / "trials.csv").read_bytes() == (pipeline / "trials.csv").read_bytes()
 
 
 def test_report_and_figures(pipeline):

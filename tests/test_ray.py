@@ -31,8 +31,9 @@ COLLECT = [
     "--towns", "town_a", "--routes", "straight,one_turn", "--episodes", 2, "--max-steps", 12, "--image-size", 32,
     "--steering-range", 30, "--seed", 7, "--repo-id", "local/tiny",
 ]  # fmt: skip
-EVAL = ["--arms", "caril,regression", "--conditions", "nominal", "--scenarios", 2, "--n-points", 50]
-THREE_JOBS = ["--arms", "caril,regression,classification_only", *EVAL[2:]]  # the third starts once one has finished
+# Three arm x run jobs: on two workers the third starts once one has finished.
+THREE_JOBS = ["--arms", "caril,regression,classification_only", "--conditions", "nominal", "--scenarios", 2,
+              "--n-points", 50]  # fmt: skip
 RUN_SPECIFIC = ("command", "workers", "timing")  # the keys of caril.json that name the run, not the data
 
 
@@ -134,28 +135,30 @@ def trained(tmp_path_factory) -> Path:
     return work / "train"
 
 
-def test_caril_eval_on_ray_writes_the_local_pools_bytes_and_ray_reruns_a_killed_workers_job(
-    trained, ray_address, tmp_path
-):
-    local, on_ray = tmp_path / "local", tmp_path / "ray"
-    run("caril_policy.evaluation.cli", "--train-dir", trained, *EVAL, "--workers", 2, "--output", local)
-    kill = {TEST_KILL_ENV: f"1:1:{tmp_path / 'tries'}"}  # the second job's worker dies on its first try
-    run(
-        "caril_policy.evaluation.cli", "--train-dir", trained, *EVAL, "--executor", "ray", "--ray-address",
-        ray_address, "--output", on_ray, env={**os.environ, **kill},
-    )  # fmt: skip
-    assert len(list((tmp_path / "tries").iterdir())) == 1  # the hook did kill a worker, and Ray ran the job again
-    files = same_files(local, on_ray)
-    assert {"results.json", "trials.csv", "report.md"} <= set(files)
-    assert any(name.startswith("trials/") for name in files)
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(trained, tmp_path_factory) -> Path:
     """The three-job caril-eval, uninterrupted, on the local pool."""
     out = tmp_path_factory.mktemp("uninterrupted") / "eval"
     run("caril_policy.evaluation.cli", "--train-dir", trained, *THREE_JOBS, "--workers", 2, "--output", out)
     return out
+
+
+def test_one_worker_writes_the_two_workers_bytes(trained, uninterrupted, tmp_path):
+    run("caril_policy.evaluation.cli", "--train-dir", trained, *THREE_JOBS, "--workers", 1, "--output", tmp_path)
+    assert {"results.json", "trials.csv", "report.md"} <= set(same_files(uninterrupted, tmp_path))
+
+
+def test_caril_eval_on_ray_writes_the_local_pools_bytes_and_ray_reruns_a_killed_workers_job(
+    trained, uninterrupted, ray_address, tmp_path
+):
+    kill = {TEST_KILL_ENV: f"1:1:{tmp_path / 'tries'}"}  # the second job's worker dies on its first try
+    on_ray = tmp_path / "ray"
+    run(
+        "caril_policy.evaluation.cli", "--train-dir", trained, *THREE_JOBS, "--executor", "ray", "--ray-address",
+        ray_address, "--output", on_ray, env={**os.environ, **kill},
+    )  # fmt: skip
+    assert len(list((tmp_path / "tries").iterdir())) == 1  # the hook did kill a worker, and Ray ran the job again
+    assert any(name.startswith("trials/") for name in same_files(uninterrupted, on_ray))
 
 
 def console(script: str, *args, env: dict | None = None) -> subprocess.CompletedProcess:
