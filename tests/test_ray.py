@@ -144,8 +144,9 @@ def uninterrupted(trained, tmp_path_factory) -> Path:
 
 
 def test_one_worker_writes_the_two_workers_bytes(trained, uninterrupted, tmp_path):
-    run("caril_policy.evaluation.cli", "--train-dir", trained, *THREE_JOBS, "--workers", 1, "--output", tmp_path)
-    assert {"results.json", "trials.csv", "report.md"} <= set(same_files(uninterrupted, tmp_path))
+    out = tmp_path / "eval"
+    run("caril_policy.evaluation.cli", "--train-dir", trained, *THREE_JOBS, "--workers", 1, "--output", out)
+    assert {"results.json", "trials.csv", "report.md"} <= set(same_files(uninterrupted, out))
 
 
 def test_caril_eval_on_ray_writes_the_local_pools_bytes_and_ray_reruns_a_killed_workers_job(
