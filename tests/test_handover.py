@@ -1,8 +1,10 @@
 """Hand-over to the expert: thresholds from a target rate, control handed back after the hold time."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
+from caril_policy.evaluation.analysis.handover_area import anchored_area, handover_summaries
 from caril_policy.evaluation.closed_loop.arms import DIAGNOSTICS, ArmContext, LoadedPolicy, arm_spec
 from caril_policy.evaluation.closed_loop.handover import HandoverArm, handover_metrics, threshold_for_rate
 from caril_policy.evaluation.closed_loop.rollout import run_trials
@@ -77,3 +79,29 @@ def test_hand_over_arm_names_are_checked():
         arm_spec("handover:entropy:2")
     with pytest.raises(ValueError, match="needs a validation set"):
         arm_spec("handover:entropy:0.1").build(ArmContext(LoadedPolicy("x", *pilotnet_policy(size=64))))
+
+
+def test_the_area_of_a_hand_made_curve_between_its_anchors():
+    # (0, 0.6) -> (0.2, 0.4) -> (0.5, 0.1) -> (1, 0): 0.1 + 0.075 + 0.025, whatever order the points come in
+    assert anchored_area([0.5, 0.2], [0.1, 0.4], policy_alone=0.6, expert_alone=0.0) == pytest.approx(0.2)
+    assert anchored_area([], [], policy_alone=0.6, expert_alone=0.2) == pytest.approx(0.4)  # the chord
+
+
+def test_the_sweep_is_anchored_at_the_policy_alone_and_the_expert_alone_per_run():
+    def trial(run, arm, departure, share=0.0):
+        return {"run": run, "arm": arm, "departure": departure, "expert_share": share}
+
+    rows = [trial("all_runs", "expert", False, 1.0)]  # driven once: the anchor at share 1 of every run
+    for run, policy_departs in (("a", True), ("b", False)):
+        rows += [trial(run, "regression", policy_departs), trial(run, "handover:entropy:0.1", False, 0.5)]
+        rows += [trial(run, "handover:random:0.1", policy_departs, 0.5)]
+    trials = pd.DataFrame(rows)
+    curves = {score: {"0.1": {"expert_share": {"mean": 0.5}}} for score in ("entropy", "random")}
+    statistics = {arm: {"departure_rate": 0.5, "ci95": [0.1, 0.9]} for arm in ("regression", "expert")}
+    summaries = handover_summaries(trials, curves, statistics)
+    entropy = summaries["entropy"]
+    assert entropy["run_areas"] == {"a": pytest.approx(0.25), "b": 0.0}  # a: the policy alone departs
+    assert entropy["area"] == pytest.approx(0.125) and entropy["ci95"][0] < 0.125 < entropy["ci95"][1]
+    assert summaries["random"]["run_areas"] == {"a": pytest.approx(0.75), "b": 0.0}  # departs at share 0.5 too
+    assert entropy["vs_random"]["difference"] == pytest.approx(-0.25)
+    assert entropy["policy_alone"]["arm"] == "regression" and entropy["expert_alone"]["arm"] == "expert"

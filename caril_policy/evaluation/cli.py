@@ -23,7 +23,7 @@ from caril_policy.evaluation.closed_loop.arm_names import (
     MC_PASSES,
 )
 from caril_policy.evaluation.closed_loop.conditions import AXES, CONDITIONS, DEFAULT_CONDITIONS
-from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE
+from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, DEFAULT_RATES, RANDOM_SCORE
 from caril_policy.evaluation.closed_loop.route_metrics import DEFAULT_POINTS
 from caril_policy.executor import add_executor_arguments
 from caril_policy.sim.roads import TOWNS
@@ -86,9 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--handover-scores",
         default="",
         help=f"comma-separated scores from {[s for s in HANDOVER_SCORES if s != RANDOM_SCORE]}; adds a hand-over arm "
-        "per score and rate, and the random baseline at the same rates (needs --val-dataset)",
+        "per score and rate, and the random baseline at the same rates (needs --val-dataset, and the arms regression "
+        "and expert in --arms: the curve's ends; ensemble too for ensemble_std)",
     )
-    handover.add_argument("--handover-rates", default="0.05,0.1,0.2", help="target intervention rates")
+    handover.add_argument(
+        "--handover-rates",
+        default=",".join(f"{rate:g}" for rate in DEFAULT_RATES),
+        help="the threshold sweep: target intervention rates on the validation frames, in (0, 1) "
+        "(default: %(default)s)",
+    )
     handover.add_argument("--handover-hold", type=int, default=DEFAULT_HOLD, help="steps the expert drives at least")
     handover.add_argument(
         "--handover-conditions", default="held_out", help="conditions the hand-over arms run in (comma-separated)"

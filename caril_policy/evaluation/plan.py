@@ -10,7 +10,7 @@ from pathlib import Path
 from caril_policy.cli_support import UsageError
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.evaluation.checkpoints import train_dir_checkpoints, trained_world, training_dataset_root
-from caril_policy.evaluation.closed_loop.arm_names import HANDOVER, handover_name
+from caril_policy.evaluation.closed_loop.arm_names import EXPERT, HANDOVER, handover_base, handover_name
 from caril_policy.evaluation.closed_loop.arms import ARMS, check_arms
 from caril_policy.evaluation.closed_loop.conditions import check_conditions
 from caril_policy.evaluation.closed_loop.experiment import Protocol
@@ -132,6 +132,12 @@ def build_plan(
         raise UsageError(
             f"--scenario-stream {scenario_stream}: {', '.join(fixed)} drive(s) the paper's fixed routes, which have "
             "the evaluation stream only; leave them out of --conditions"
+        )
+    anchors = {EXPERT, *(handover_base(arm.split(":")[1]) for arm in extra_arms)} if extra_arms else set()
+    if anchors - {arm.name for arm in checked_arms}:
+        raise UsageError(
+            f"--handover-scores: the hand-over curves end at the policy alone and the expert alone; add "
+            f"{','.join(sorted(anchors - {arm.name for arm in checked_arms}))} to --arms"
         )
     if handover_hold < 1:
         raise UsageError(f"--handover-hold must be at least 1, got {handover_hold}")

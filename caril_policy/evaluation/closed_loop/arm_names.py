@@ -31,6 +31,11 @@ HANDOVER = "handover"
 HANDOVER_SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std", "ensemble_std", RANDOM_SCORE)
 
 
+def handover_base(score: str) -> str:
+    """The arm a hand-over on ``score`` falls back from (its policy alone: the curve's end at expert share 0)."""
+    return "ensemble" if score == "ensemble_std" else "regression"
+
+
 def handover_name(score: str, rate: float) -> str:
     return f"{HANDOVER}:{score}:{rate:g}"
 

@@ -33,6 +33,7 @@ from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-e
     HANDOVER_SCORES,
     MC_PASSES,
     SHARED_RUN,
+    handover_base,
     handover_name,
 )
 from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
@@ -399,7 +400,7 @@ def _handover_spec(name: str) -> ArmSpec:
         raise ValueError(f"the target intervention rate in {name!r} must be in (0, 1)")
 
     def build(c: ArmContext) -> Arm:
-        if score == "ensemble_std":
+        if handover_base(score) == "ensemble":
             base = EnsembleArm(c.runs)
         else:
             base = CarilArm(c.loaded, False, mc_passes=c.mc_passes, monitor_mc=score == "mc_std")

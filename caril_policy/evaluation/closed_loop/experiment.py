@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from caril_policy.evaluation.analysis.handover_area import SUMMARY, handover_summaries
 from caril_policy.evaluation.analysis.statistics import (
     exact_mcnemar,
     hierarchical_bootstrap,
@@ -300,15 +301,18 @@ def compared(a: str, b: str) -> bool:
     return rate_a == rate_b and RANDOM_SCORE in (score_a, score_b)
 
 
-def handover_curves(by_arm: dict[str, dict]) -> dict:
+def handover_curves(by_arm: dict[str, dict], trials: pd.DataFrame) -> dict:
     """``score -> rate -> {interventions_per_km, expert_share, departure_rate, ci95, ...}`` of the
-    hand-over arms of one condition."""
+    hand-over arms of one condition, and ``score -> summary -> {area, ci95, ...}`` (the area under the
+    curve: :mod:`caril_policy.evaluation.analysis.handover_area`)."""
     curves: dict = {}
     for name, stats in by_arm.items():
         if name.startswith(HANDOVER + ":"):
             _, score, rate = name.split(":")
             keys = ("departure_rate", "ci95", "departures", "n_trials", *HANDOVER_METRICS)
             curves.setdefault(score, {})[rate] = {key: stats[key] for key in keys}
+    for score, summary in handover_summaries(trials, curves, by_arm).items():
+        curves[score][SUMMARY] = summary
     return curves
 
 
@@ -336,5 +340,5 @@ def condition_results(trials: pd.DataFrame, arms: tuple[str, ...], condition: Co
         "paired": paired
         | ({k: legacy[k] for k in ("rescued", "lost", "both_departed", "neither_departed")} if legacy else {}),
         "runs": per_run(trials),
-        "handover": handover_curves(statistics),
+        "handover": handover_curves(statistics, trials),
     }

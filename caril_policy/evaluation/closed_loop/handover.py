@@ -12,6 +12,9 @@ import numpy as np
 RANDOM_SCORE = "random"
 HANDOVER_STREAM = 0x4A  # the random baseline's stream is derived from the trial's stream seed with this word
 DEFAULT_HOLD = 10  # [steps]: 1 s at 10 Hz
+# The threshold sweep (target rates on the validation frames): off the training distribution the scores run
+# higher, so the low rates are what brings a curve towards expert share 0 (docs/uncertainty-and-handover.md).
+DEFAULT_RATES = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.4, 0.6)
 
 
 def logged_score(diagnostics, name: str):

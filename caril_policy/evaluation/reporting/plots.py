@@ -12,6 +12,8 @@ from matplotlib.figure import Figure
 from PIL import Image
 from sklearn.metrics import ConfusionMatrixDisplay
 
+from caril_policy.evaluation.analysis.handover_area import SUMMARY, rate_entries
+from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE
 from caril_policy.evaluation.closed_loop.rollout import Trial
 from caril_policy.sim import Scenario, route_from_spec
 
@@ -231,14 +233,23 @@ def plot_axis(name: str, axis: dict, arms: list[str], path: Path) -> Path:
 
 
 def plot_handover(curves: dict, condition: str, path: Path) -> Path:
-    """Departure rate against the share of the distance the expert drove, one curve per hand-over score
-    over its target rates; the random hand-over dashed."""
+    """Departure rate against the share of the distance the expert drove, one curve per hand-over score over
+    its target rates, from the policy alone (share 0) to the expert alone (share 1) where the results have those
+    anchors, the area in the legend; the random hand-over dashed."""
     lines = {}
-    for score, by_rate in curves.items():
-        entries = [by_rate[rate] for rate in sorted(by_rate, key=float)]
-        lines[score] = ([e["expert_share"]["mean"] or 0.0 for e in entries], entries)
+    for score, curve in curves.items():
+        entries = list(rate_entries(curve).values())
+        shares = [e["expert_share"]["mean"] or 0.0 for e in entries]
+        summary = curve.get(SUMMARY)
+        if summary:
+            order = np.argsort(shares, kind="stable")
+            entries = [summary["policy_alone"], *(entries[i] for i in order), summary["expert_alone"]]
+            shares = [0.0, *(shares[i] for i in order), 1.0]
+            score = f"{score} (area {summary['area']:.3f})"
+        lines[score] = (shares, entries)
     xlabel = "share of the distance the expert drove"
-    return plot_departure_curves(lines, xlabel, f"hand-over trade-off, {condition}", path, dashed=("random",))
+    dashed = tuple(name for name in lines if name.startswith(RANDOM_SCORE))
+    return plot_departure_curves(lines, xlabel, f"hand-over trade-off, {condition}", path, dashed=dashed)
 
 
 def plot_confidence(trials: dict[str, Trial], tau: float, title: str, path: Path) -> Path:

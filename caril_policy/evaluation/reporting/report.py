@@ -8,8 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
+from caril_policy.evaluation.analysis.handover_area import SUMMARY, rate_entries
 from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
 from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover, policy_arms
+from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE
 from caril_policy.evaluation.reporting.axes_section import axes_section
 from caril_policy.evaluation.reporting.cells import interval, number, points, rate_cell
 from caril_policy.evaluation.reporting.explain_section import explain_section
@@ -386,12 +388,28 @@ def failure_table(prediction: dict) -> list[str]:
 
 
 def handover_table(curves: dict) -> list[str]:
-    lines = [
+    """The area of each score's curve (where the results have one) and the per-rate entries."""
+    lines = []
+    summaries = {score: curve[SUMMARY] for score, curve in curves.items() if SUMMARY in curve}
+    if summaries:
+        lines += [
+            "| score | area under departures vs expert share (lower is better) [95% CI over runs] | "
+            "measured expert shares | area − random's [95% CI over runs] |",
+            "|---|---|---|---|",
+        ]
+        for score, e in summaries.items():
+            low, high = e["expert_share_range"]
+            lines.append(
+                f"| {score} | {interval(e)} | {100 * low:.0f}% to {100 * high:.0f}% | "
+                f"{interval(_difference(e.get('vs_random')))} |"
+            )
+        lines.append("")
+    lines += [
         "| score | target rate | interventions / km | expert share of distance | s between hand-overs | departures |",
         "|---|---|---|---|---|---|",
     ]
     for score, by_rate in curves.items():
-        for rate, e in by_rate.items():
+        for rate, e in rate_entries(by_rate).items():
             lines.append(
                 f"| {score} | {rate} | {interval(e['interventions_per_km'])} | {interval(e['expert_share'], True)} | "
                 f"{interval(e['time_between_interventions'])} | {rate_cell(e)} |"
@@ -399,36 +417,68 @@ def handover_table(curves: dict) -> list[str]:
     return lines
 
 
+def _difference(vs_random: dict | None) -> dict | None:
+    return vs_random and {"mean": vs_random["difference"], "ci95": vs_random["ci95"]}
+
+
+def area_finding(condition: str, curves: dict) -> str:
+    """The score with the smallest area and whether its interval over runs excludes random's area."""
+    summaries = {score: curve[SUMMARY] for score, curve in curves.items()}
+    best = min(summaries, key=lambda score: summaries[score]["area"])
+    e, reference = summaries[best], summaries.get(RANDOM_SCORE)
+    line = (
+        f"- **{condition}**: the smallest area under departures against expert share (anchored at the policy alone "
+        f"and the expert alone; lower is better) is {best}'s, {interval(e)}"
+    )
+    if best == RANDOM_SCORE:
+        return line + ": no score hands over better than at random."
+    if reference is None:
+        return line + "."
+    line += f"; random's is {interval(reference)}"
+    if e["ci95"] is None:
+        return line + f": {best} is one policy for all runs, so its area has no interval over runs to compare."
+    excludes = not e["ci95"][0] <= reference["area"] <= e["ci95"][1]
+    verdict = "excludes" if excludes else "does not exclude"
+    paired = (
+        f" (paired over runs, {best} − random = {interval(_difference(e['vs_random']))})" if e.get("vs_random") else ""
+    )
+    return line + f": {best}'s interval {verdict} random's area{paired}."
+
+
 def handover_findings(condition: str, curves: dict, paired: dict) -> list[str]:
-    """Which score buys the most safety per intervention: mean departure rate over the target rates and
-    the expert share it took, and each score against the random hand-over at the same rate."""
+    """Which score buys the most safety per intervention: the smallest area under the curve (results with
+    summaries) or else the mean departure rate over the target rates; each score against the random hand-over
+    at the same rates."""
     if not curves:
         return []
-    summary = {
-        score: (
-            float(np.mean([e["departure_rate"] for e in by_rate.values()])),
-            float(np.mean([e["expert_share"]["mean"] or 0.0 for e in by_rate.values()])),
-        )
-        for score, by_rate in curves.items()
-    }
-    best = min(summary, key=lambda score: summary[score])
-    lines = [
-        f"- **{condition}**: over the target rates, the fewest departures come with {best} (mean departure rate "
-        f"{100 * summary[best][0]:.0f}% with the expert driving {100 * summary[best][1]:.0f}% of the distance); "
-        + "; ".join(f"{s}: {100 * d:.0f}% at {100 * e:.0f}%" for s, (d, e) in summary.items() if s != best)
-        + "."
-    ]
+    if all(SUMMARY in curve for curve in curves.values()):
+        lines = [area_finding(condition, curves)]
+    else:  # results written before the areas
+        summary = {
+            score: (
+                float(np.mean([e["departure_rate"] for e in by_rate.values()])),
+                float(np.mean([e["expert_share"]["mean"] or 0.0 for e in by_rate.values()])),
+            )
+            for score, by_rate in curves.items()
+        }
+        best = min(summary, key=lambda score: summary[score])
+        lines = [
+            f"- **{condition}**: over the target rates, the fewest departures come with {best} (mean departure rate "
+            f"{100 * summary[best][0]:.0f}% with the expert driving {100 * summary[best][1]:.0f}% of the distance); "
+            + "; ".join(f"{s}: {100 * d:.0f}% at {100 * e:.0f}%" for s, (d, e) in summary.items() if s != best)
+            + "."
+        ]
+    against: dict[str, list[bool]] = {}
     for key, pair in paired.items():
         if "__vs__" not in key or not key.startswith("handover:"):
             continue
         a, b = key.split("__vs__")
-        if not b.startswith("handover:random:"):
-            continue
-        verdict = "significant" if significant(pair) else "not significant"
-        adjusted = pair.get("p_adjusted", pair["mcnemar_p"])
+        if b.startswith("handover:random:"):
+            against.setdefault(a.split(":")[1], []).append(significant(pair))
+    for score, verdicts in against.items():
         lines.append(
-            f"- {a} vs {b}: rescued {pair['rescued']}, lost {pair['lost']} (McNemar p = {pair['mcnemar_p']:.3g}, "
-            f"run-aware adjusted {adjusted:.3g}: {verdict})."
+            f"- {score} vs random at the same rate: significantly fewer or more departures (run-aware, adjusted) at "
+            f"{sum(verdicts)} of {len(verdicts)} rates."
         )
     return lines
 
@@ -443,8 +493,10 @@ def _handover_section(results: dict, rel: dict) -> list[str]:
         "",
         f"When a score exceeds its threshold (set so that a target rate of the validation frames would trigger), "
         f"the expert drives for at least {results['setup']['handover_hold_steps']} steps, then hands back to the "
-        "regression arm; `random` triggers at random at the same rates. Means with 95% bootstrap intervals "
-        "(runs, then scenarios):",
+        "regression arm (the ensemble for ensemble_std); `random` triggers at random at the same rates. The area "
+        "under each score's curve (departure rate against the expert's share of the distance, over the target "
+        "rates, from the policy alone at share 0 to the expert alone at 1) is a mean over training runs with a "
+        "t interval over them; per rate, means with 95% bootstrap intervals (runs, then scenarios):",
         "",
         *handover_findings(condition, curves, results["conditions"][condition]["paired"]),
         "",
