@@ -22,6 +22,7 @@ from caril_policy.evaluation.closed_loop.conditions import AXES, Axis
 from caril_policy.evaluation.closed_loop.rollout import STEP_COLUMNS
 from caril_policy.evaluation.pipeline import STAGES
 from caril_policy.evaluation.reporting import readme as readme_cli
+from caril_policy.evaluation.reporting.cells import number
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
@@ -163,6 +164,14 @@ def test_results_hold_the_hand_over_curve(pipeline):
         assert {"interventions_per_km", "expert_share", "departure_rate", "ci95"} <= set(entry), score
         assert 0.0 <= entry["expert_share"]["mean"] <= 1.0
     assert results["handover"]["ensemble_std"]["0.2"]["n_trials"] == 3  # shared by the runs: driven once
+    for score, base in (("entropy", "regression"), ("ensemble_std", "ensemble"), ("random", "regression")):
+        summary = results["handover"][score]["summary"]  # the area under the curve, anchored at both ends
+        assert 0.0 <= summary["area"] <= 1.0 and summary["policy_alone"]["arm"] == base, score
+        assert summary["expert_alone"]["arm"] == "expert" and len(summary["run_areas"]) == (
+            1 if base == "ensemble" else 2
+        )
+    assert results["handover"]["entropy"]["summary"]["ci95"] is not None  # over the two runs
+    assert results["handover"]["ensemble_std"]["summary"]["ci95"] is None  # one ensemble: no interval over runs
     assert "handover:entropy:0.2" not in results["conditions"]["paper"]["arms"]  # only where asked
     paired = results["conditions"]["nominal"]["paired"]
     assert (
@@ -171,6 +180,8 @@ def test_results_hold_the_hand_over_curve(pipeline):
     assert not any(key.startswith("caril__vs__handover") for key in paired)
     report = (pipeline / "report.md").read_text()
     assert "Hand-over to the expert" in report and "figures/handover.png" in report
+    assert "the smallest area under departures against expert share" in report
+    assert f"| entropy | {number(results['handover']['entropy']['summary']['area'])} [" in report  # area [ci95]
 
 
 def test_results_hold_each_axis_level_its_summary_and_the_primary_tests(pipeline):
@@ -355,6 +366,7 @@ def test_without_the_paper_condition_no_paper_tables_are_claimed(pipeline, tmp_p
         (["--arms", "caril,oracle"], "unknown arm"),
         (["--arms", "caril,caril"], "named twice"),
         (["--town", "town_z"], "unknown town"),
+        (["--arms", "caril", "--handover-scores", "entropy"], "add expert,regression to --arms"),
         ([], "give at least one --train-dir or --checkpoint"),
     ],
 )

@@ -400,7 +400,7 @@ def handover_table(curves: dict) -> list[str]:
         for score, e in summaries.items():
             low, high = e["expert_share_range"]
             lines.append(
-                f"| {score} | {interval(e)} | {100 * low:.0f}% to {100 * high:.0f}% | "
+                f"| {score} | {interval(_area(e))} | {100 * low:.0f}% to {100 * high:.0f}% | "
                 f"{interval(_difference(e.get('vs_random')))} |"
             )
         lines.append("")
@@ -417,6 +417,10 @@ def handover_table(curves: dict) -> list[str]:
     return lines
 
 
+def _area(summary: dict) -> dict:
+    return {"mean": summary["area"], "ci95": summary["ci95"]}
+
+
 def _difference(vs_random: dict | None) -> dict | None:
     return vs_random and {"mean": vs_random["difference"], "ci95": vs_random["ci95"]}
 
@@ -428,20 +432,25 @@ def area_finding(condition: str, curves: dict) -> str:
     e, reference = summaries[best], summaries.get(RANDOM_SCORE)
     line = (
         f"- **{condition}**: the smallest area under departures against expert share (anchored at the policy alone "
-        f"and the expert alone; lower is better) is {best}'s, {interval(e)}"
+        f"and the expert alone; lower is better) is {best}'s, {interval(_area(e))}"
     )
     if best == RANDOM_SCORE:
         return line + ": no score hands over better than at random."
     if reference is None:
         return line + "."
-    line += f"; random's is {interval(reference)}"
-    if e["ci95"] is None:
-        return line + f": {best} is one policy for all runs, so its area has no interval over runs to compare."
+    line += f"; random's is {interval(_area(reference))}"
+    difference = _difference(e.get("vs_random"))
+    if e["ci95"] is None:  # a shared arm (the ensemble): against each of random's runs instead
+        if not difference or difference["ci95"] is None:
+            return line + f": {best} is one policy for all runs, so its area has no interval over runs to compare."
+        excludes = not difference["ci95"][0] <= 0.0 <= difference["ci95"][1]
+        return line + (
+            f": {best} is one policy for all runs (no interval of its own); against random's runs, {best} − random = "
+            f"{interval(difference)}, which {'excludes' if excludes else 'does not exclude'} 0."
+        )
     excludes = not e["ci95"][0] <= reference["area"] <= e["ci95"][1]
     verdict = "excludes" if excludes else "does not exclude"
-    paired = (
-        f" (paired over runs, {best} − random = {interval(_difference(e['vs_random']))})" if e.get("vs_random") else ""
-    )
+    paired = f" (paired over runs, {best} − random = {interval(difference)})" if difference else ""
     return line + f": {best}'s interval {verdict} random's area{paired}."
 
 
@@ -477,7 +486,7 @@ def handover_findings(condition: str, curves: dict, paired: dict) -> list[str]:
             against.setdefault(a.split(":")[1], []).append(significant(pair))
     for score, verdicts in against.items():
         lines.append(
-            f"- {score} vs random at the same rate: significantly fewer or more departures (run-aware, adjusted) at "
+            f"- {score} vs random at the same rate: a significant difference in departures (run-aware, adjusted) at "
             f"{sum(verdicts)} of {len(verdicts)} rates."
         )
     return lines
