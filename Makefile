@@ -12,7 +12,9 @@ DEMO_CHECKPOINTS ?= last
 DEMO_ARMS ?= caril,regression,classification_only,expert,caril_disagreement,caril_blend,caril_learned_gate,oracle_gate
 # Conditions: named ones and shift axes (every level of the axis, level 0 = nominal), docs/evaluation.md.
 DEMO_CONDITIONS ?= curvature,disturbed,held_out,paper
-DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.05,0.2
+# Hand-over: 4 of caril-eval's 8 default target rates (each rate is ~0.5-1 min of the demo's evaluation);
+# make experiment sweeps all 8 (docs/uncertainty-and-handover.md).
+DEMO_HANDOVER ?= --handover-scores one_minus_max_p,mc_std,ensemble_std --handover-rates 0.005,0.02,0.05,0.2
 DEMO_REGRESSION_ONLY ?= 0
 DEMO_POINTS ?= 100
 DEMO_WORKERS ?= 2
@@ -122,8 +124,7 @@ experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=50 \
 		DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) \
 		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),caril_expected,caril_calibrated,mc_dropout,ensemble,regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
-		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std \
-		--handover-rates 0.05,0.2"
+		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std"
 
 # Its data aggregation comparison, from all 5 runs of make experiment.
 experiment-dagger:

@@ -366,7 +366,6 @@ def test_without_the_paper_condition_no_paper_tables_are_claimed(pipeline, tmp_p
         (["--arms", "caril,oracle"], "unknown arm"),
         (["--arms", "caril,caril"], "named twice"),
         (["--town", "town_z"], "unknown town"),
-        (["--arms", "caril", "--handover-scores", "entropy"], "add expert,regression to --arms"),
         ([], "give at least one --train-dir or --checkpoint"),
     ],
 )

@@ -86,8 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--handover-scores",
         default="",
         help=f"comma-separated scores from {[s for s in HANDOVER_SCORES if s != RANDOM_SCORE]}; adds a hand-over arm "
-        "per score and rate, and the random baseline at the same rates (needs --val-dataset, and the arms regression "
-        "and expert in --arms: the curve's ends; ensemble too for ensemble_std)",
+        "per score and rate, and the random baseline at the same rates (needs --val-dataset); the curves' ends, the "
+        "regression arm (the ensemble for ensemble_std) and the expert, drive there too if --arms lacks them",
     )
     handover.add_argument(
         "--handover-rates",

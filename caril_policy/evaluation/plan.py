@@ -120,8 +120,9 @@ def build_plan(
     try:
         checked_conditions = check_conditions(split(conditions))
         extra_arms = handover_arms(handover_scores, handover_rates)
+        anchors = [arm for arm in curve_anchors(extra_arms) if arm not in split(arms)]
         policies = parse_policy_flags(policy, reserved=set(ARMS))
-        checked_arms = check_arms(split(arms) + extra_arms + list(policies), policies=policies)
+        checked_arms = check_arms(split(arms) + anchors + extra_arms + list(policies), policies=policies)
         checked_handover_conditions = tuple(c.name for c in check_conditions(split(handover_conditions)))
     except ValueError as error:
         raise UsageError(str(error)) from error
@@ -132,12 +133,6 @@ def build_plan(
         raise UsageError(
             f"--scenario-stream {scenario_stream}: {', '.join(fixed)} drive(s) the paper's fixed routes, which have "
             "the evaluation stream only; leave them out of --conditions"
-        )
-    anchors = {EXPERT, *(handover_base(arm.split(":")[1]) for arm in extra_arms)} if extra_arms else set()
-    if anchors - {arm.name for arm in checked_arms}:
-        raise UsageError(
-            f"--handover-scores: the hand-over curves end at the policy alone and the expert alone; add "
-            f"{','.join(sorted(anchors - {arm.name for arm in checked_arms}))} to --arms"
         )
     if handover_hold < 1:
         raise UsageError(f"--handover-hold must be at least 1, got {handover_hold}")
@@ -197,7 +192,9 @@ def build_plan(
         n_points=n_points,
         stream=scenario_stream,
         arm_conditions={
-            arm.name: checked_handover_conditions for arm in checked_arms if arm.name.startswith(HANDOVER + ":")
+            arm.name: checked_handover_conditions
+            for arm in checked_arms
+            if arm.name.startswith(HANDOVER + ":") or arm.name in anchors
         },
     )
     for name, root in {"--val-dataset": val_dataset, **sets}.items():
@@ -257,6 +254,13 @@ def handover_arms(scores_text: str, rates_text: str) -> list[str]:
     except ValueError:
         raise UsageError(f"--handover-rates must be numbers, got {rates_text!r}") from None
     return [handover_name(score, rate) for score in [*scores, RANDOM_SCORE] for rate in rates]
+
+
+def curve_anchors(handover: list[str]) -> list[str]:
+    """The arms the hand-over curves end at: each score's policy alone (expert share 0) and the expert alone (1).
+    Those missing from ``--arms`` are driven in the hand-over conditions only."""
+    bases = [handover_base(arm.split(":")[1]) for arm in handover]
+    return list(dict.fromkeys([*bases, EXPERT])) if handover else []
 
 
 def _offline_sets(items: list[str]) -> dict[str, Path]:
