@@ -455,39 +455,42 @@ def area_finding(condition: str, curves: dict) -> str:
 
 
 def handover_findings(condition: str, curves: dict, paired: dict) -> list[str]:
-    """Which score buys the most safety per intervention: the smallest area under the curve (results with
-    summaries) or else the mean departure rate over the target rates; each score against the random hand-over
-    at the same rates."""
+    """Which score buys the most safety per intervention: the smallest area under the curve, and per score at
+    how many rates it differs from the random hand-over at the same rate (results written before the areas:
+    the mean departure rate over the target rates, and each pair against random)."""
     if not curves:
         return []
-    if all(SUMMARY in curve for curve in curves.values()):
-        lines = [area_finding(condition, curves)]
-    else:  # results written before the areas
-        summary = {
-            score: (
-                float(np.mean([e["departure_rate"] for e in by_rate.values()])),
-                float(np.mean([e["expert_share"]["mean"] or 0.0 for e in by_rate.values()])),
-            )
-            for score, by_rate in curves.items()
-        }
-        best = min(summary, key=lambda score: summary[score])
-        lines = [
-            f"- **{condition}**: over the target rates, the fewest departures come with {best} (mean departure rate "
-            f"{100 * summary[best][0]:.0f}% with the expert driving {100 * summary[best][1]:.0f}% of the distance); "
-            + "; ".join(f"{s}: {100 * d:.0f}% at {100 * e:.0f}%" for s, (d, e) in summary.items() if s != best)
-            + "."
-        ]
-    against: dict[str, list[bool]] = {}
+    against: dict[str, list[tuple[str, dict]]] = {}
     for key, pair in paired.items():
-        if "__vs__" not in key or not key.startswith("handover:"):
-            continue
-        a, b = key.split("__vs__")
-        if b.startswith("handover:random:"):
-            against.setdefault(a.split(":")[1], []).append(significant(pair))
-    for score, verdicts in against.items():
-        lines.append(
+        a, _, b = key.partition("__vs__")
+        if a.startswith("handover:") and b.startswith("handover:random:"):
+            against.setdefault(a.split(":")[1], []).append((f"{a} vs {b}", pair))
+    if all(SUMMARY in curve for curve in curves.values()):
+        return [area_finding(condition, curves)] + [
             f"- {score} vs random at the same rate: a significant difference in departures (run-aware, adjusted) at "
-            f"{sum(verdicts)} of {len(verdicts)} rates."
+            f"{sum(significant(pair) for _, pair in pairs)} of {len(pairs)} rates."
+            for score, pairs in against.items()
+        ]
+    summary = {
+        score: (
+            float(np.mean([e["departure_rate"] for e in by_rate.values()])),
+            float(np.mean([e["expert_share"]["mean"] or 0.0 for e in by_rate.values()])),
+        )
+        for score, by_rate in curves.items()
+    }
+    best = min(summary, key=lambda score: summary[score])
+    lines = [
+        f"- **{condition}**: over the target rates, the fewest departures come with {best} (mean departure rate "
+        f"{100 * summary[best][0]:.0f}% with the expert driving {100 * summary[best][1]:.0f}% of the distance); "
+        + "; ".join(f"{s}: {100 * d:.0f}% at {100 * e:.0f}%" for s, (d, e) in summary.items() if s != best)
+        + "."
+    ]
+    for name, pair in (item for pairs in against.values() for item in pairs):
+        verdict = "significant" if significant(pair) else "not significant"
+        adjusted = pair.get("p_adjusted", pair["mcnemar_p"])
+        lines.append(
+            f"- {name}: rescued {pair['rescued']}, lost {pair['lost']} (McNemar p = {pair['mcnemar_p']:.3g}, "
+            f"run-aware adjusted {adjusted:.3g}: {verdict})."
         )
     return lines
 
