@@ -21,6 +21,7 @@ from caril_policy.evaluation.closed_loop.arms import ARMS, ArmSpec
 from caril_policy.evaluation.closed_loop.conditions import AXES, Axis
 from caril_policy.evaluation.closed_loop.rollout import STEP_COLUMNS
 from caril_policy.evaluation.pipeline import STAGES
+from caril_policy.evaluation.plan import build_plan
 from caril_policy.evaluation.reporting import readme as readme_cli
 from caril_policy.evaluation.reporting.cells import number
 
@@ -155,7 +156,7 @@ def test_results_hold_uncertainty_quality_calibration_and_failure_prediction(pip
     assert "Is the confidence any good?" in report and "the best error detector is" in report
 
 
-def test_results_hold_the_hand_over_curve(pipeline):
+def test_results_hold_the_hand_over_curve(pipeline, tmp_path):
     results = json.loads((pipeline / "results.json").read_text())
     assert results["setup"]["handover_condition"] == "nominal"
     assert set(results["handover"]) == {"entropy", "ensemble_std", "random"}
@@ -178,6 +179,13 @@ def test_results_hold_the_hand_over_curve(pipeline):
         "handover:entropy:0.2__vs__handover:random:0.2" in paired and "regression__vs__handover:entropy:0.2" in paired
     )
     assert not any(key.startswith("caril__vs__handover") for key in paired)
+    # the curve's ends missing from --arms drive in the hand-over conditions only
+    args = [*train_dirs(pipeline), "--arms", "caril", "--handover-scores", "ensemble_std"]
+    args += ["--val-dataset", str(pipeline.parent / "raw")]
+    plan = build_plan(**vars(eval_cli.build_parser().parse_args([*args, "--output", str(tmp_path / "eval")])))
+    anchors = ("ensemble", "regression", "expert")  # ensemble_std's policy alone, random's, the expert
+    assert plan.protocol.arms[:4] == ("caril", *anchors) and len(plan.protocol.arms) == 4 + 2 * 8  # 8 rates
+    assert plan.protocol.arm_conditions["expert"] == ("held_out",) and "caril" not in plan.protocol.arm_conditions
     report = (pipeline / "report.md").read_text()
     assert "Hand-over to the expert" in report and "figures/handover.png" in report
     assert "the smallest area under departures against expert share" in report
