@@ -11,7 +11,7 @@ from caril_policy.cli_support import UsageError
 from caril_policy.configuration_caril import CarilConfig
 from caril_policy.evaluation.analysis.improved_choice import read_choice
 from caril_policy.evaluation.checkpoints import train_dir_checkpoints, trained_world, training_dataset_root
-from caril_policy.evaluation.closed_loop.arm_names import HANDOVER, IMPROVED, handover_name
+from caril_policy.evaluation.closed_loop.arm_names import EXPERT, HANDOVER, IMPROVED, handover_base, handover_name
 from caril_policy.evaluation.closed_loop.arms import ARMS, check_arms
 from caril_policy.evaluation.closed_loop.conditions import check_conditions
 from caril_policy.evaluation.closed_loop.experiment import Protocol
@@ -123,8 +123,9 @@ def build_plan(
     try:
         checked_conditions = check_conditions(split(conditions))
         extra_arms = handover_arms(handover_scores, handover_rates)
+        anchors = [arm for arm in curve_anchors(extra_arms) if arm not in split(arms)]
         policies = parse_policy_flags(policy, reserved=set(ARMS))
-        checked_arms = check_arms(split(arms) + extra_arms + list(policies), policies=policies)
+        checked_arms = check_arms(split(arms) + anchors + extra_arms + list(policies), policies=policies)
         checked_handover_conditions = tuple(c.name for c in check_conditions(split(handover_conditions)))
     except ValueError as error:
         raise UsageError(str(error)) from error
@@ -198,7 +199,9 @@ def build_plan(
         n_points=n_points,
         stream=scenario_stream,
         arm_conditions={
-            arm.name: checked_handover_conditions for arm in checked_arms if arm.name.startswith(HANDOVER + ":")
+            arm.name: checked_handover_conditions
+            for arm in checked_arms
+            if arm.name.startswith(HANDOVER + ":") or arm.name in anchors
         },
     )
     for name, root in {"--val-dataset": val_dataset, **sets}.items():
@@ -271,6 +274,13 @@ def handover_arms(scores_text: str, rates_text: str) -> list[str]:
     except ValueError:
         raise UsageError(f"--handover-rates must be numbers, got {rates_text!r}") from None
     return [handover_name(score, rate) for score in [*scores, RANDOM_SCORE] for rate in rates]
+
+
+def curve_anchors(handover: list[str]) -> list[str]:
+    """The arms the hand-over curves end at: each score's policy alone (expert share 0) and the expert alone (1).
+    Those missing from ``--arms`` are driven in the hand-over conditions only."""
+    bases = [handover_base(arm.split(":")[1]) for arm in handover]
+    return list(dict.fromkeys([*bases, EXPERT])) if handover else []
 
 
 def _offline_sets(items: list[str]) -> dict[str, Path]:
