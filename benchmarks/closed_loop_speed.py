@@ -5,9 +5,12 @@ For each (backbone, image size) it drives town_b's straight route: the env alone
 action, then caril-eval's rollout of the ``caril`` arm (LeRobot preprocessing, select_action with the
 correction, the per-step log) with one env and with batches of 10 and 30 seeded envs (30: the demo's
 scenarios per condition, the evaluator's own batch), then computes one trial's metrics.
-Run: .venv/bin/python benchmarks/closed_loop_speed.py
+Run: .venv/bin/python benchmarks/closed_loop_speed.py [--threads 1] [--cases pilotnet:64]
+(``--threads 1``: one torch thread, as caril-eval's workers run; the default is torch's own).
 """
 
+import argparse
+import os
 import platform
 import time
 
@@ -49,10 +52,18 @@ def closed_loop(loaded: LoadedPolicy, world: World, trials: int) -> tuple[float,
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own)")
+    parser.add_argument("--cases", default=",".join(f"{b}:{s}" for b, s in CASES), help="backbone:size,...")
+    args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    cases = [(case.split(":")[0], int(case.split(":")[1])) for case in args.cases.split(",")]
+    print(f"load average {os.getloadavg()[0]:.1f} at the start")
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads")
     print(f"{'backbone':9} {'size':>4} {'env alone':>10} {'B=1 steps/s':>12} {'ratio':>6} {'B=10 steps/s':>13}"
           f" {'ratio':>6} {'B=30 steps/s':>13} {'ratio':>6} {'metrics s/trial':>16} {'of drive time':>14}")  # fmt: skip
-    for backbone, size in CASES:
+    for backbone, size in cases:
         policy, pre, post = untrained_policy(backbone, size)
         with torch.no_grad():  # steer exactly 0 and be sure of it: whole episodes on the straight route
             policy.model.regression_head[-1].weight.zero_()
