@@ -27,28 +27,35 @@ CASES = (("pilotnet", 64), ("resnet18", 64), ("resnet18", 160))
 N_POINTS = 200
 
 
-def env_alone(world: World, steps: int) -> float:
-    env, done, count, start = (
-        CarilDrivingEnv(town="town_b", route="straight", world=world),
-        True,
-        0,
-        time.perf_counter(),
-    )
+class Clock:
+    """Wall and CPU seconds (this process's) since it was made: on a shared machine the CPU seconds measure the
+    work, the wall seconds the work and the neighbours."""
+
+    def __init__(self):
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def rates(self, count: int) -> tuple[float, float]:
+        """``count`` per wall second and per CPU second."""
+        return count / (time.perf_counter() - self.wall), count / (time.process_time() - self.cpu)
+
+
+def env_alone(world: World, steps: int) -> tuple[float, float]:
+    env, done, count, clock = CarilDrivingEnv(town="town_b", route="straight", world=world), True, 0, Clock()
     while count < steps:
         if done:
             env.reset(seed=count)
         _, _, terminated, truncated, _ = env.step(np.zeros(1, dtype=np.float32))
         done, count = terminated or truncated, count + 1
-    return count / (time.perf_counter() - start)
+    return clock.rates(count)
 
 
-def closed_loop(loaded: LoadedPolicy, world: World, trials: int) -> tuple[float, list, float]:
+def closed_loop(loaded: LoadedPolicy, world: World, trials: int) -> tuple[tuple[float, float], list, float]:
     scenarios = paper_scenarios("town_b", trials, routes=("straight",))
-    start = time.perf_counter()
+    clock = Clock()
     arm = ARMS["caril"].build(ArmContext(loaded))
     done = run_trials(arm, scenarios, world, [stream_seed(s, "caril", 0) for s in scenarios])
-    seconds = time.perf_counter() - start
-    return sum(len(t.steps) for t in done) / seconds, done, seconds / trials
+    seconds = time.perf_counter() - clock.wall
+    return clock.rates(sum(len(t.steps) for t in done)), done, seconds / trials
 
 
 def main() -> None:
@@ -61,8 +68,7 @@ def main() -> None:
     cases = [(case.split(":")[0], int(case.split(":")[1])) for case in args.cases.split(",")]
     print(f"load average {os.getloadavg()[0]:.1f} at the start")
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads")
-    print(f"{'backbone':9} {'size':>4} {'env alone':>10} {'B=1 steps/s':>12} {'ratio':>6} {'B=10 steps/s':>13}"
-          f" {'ratio':>6} {'B=30 steps/s':>13} {'ratio':>6} {'metrics s/trial':>16} {'of drive time':>14}")  # fmt: skip
+    print("steps/s per wall second (per CPU second of this process); ratio: against the env alone, wall (CPU)")
     for backbone, size in cases:
         policy, pre, post = untrained_policy(backbone, size)
         with torch.no_grad():  # steer exactly 0 and be sure of it: whole episodes on the straight route
@@ -72,6 +78,7 @@ def main() -> None:
 
         world = World(image_size=(size, size), initial_offset=0.0)
         loaded = LoadedPolicy("untrained", policy, pre, post)
+        closed_loop(loaded, world, 1)  # warm-up: what a worker does once (imports, the encoder's inference copy)
         alone = env_alone(world, 600)
         single, (trial,), single_trial_seconds = closed_loop(loaded, world, 1)
         batched, _, _ = closed_loop(loaded, world, 10)
@@ -79,11 +86,13 @@ def main() -> None:
         start = time.perf_counter()
         trial_metrics(trial, N_POINTS, world.policy_frequency)
         metrics = time.perf_counter() - start
-        print(
-            f"{backbone:9} {size:4d} {alone:10.0f} {single:12.0f} {single / alone:6.2f} {batched:13.0f}"
-            f" {batched / alone:6.2f} {evaluator:13.0f} {evaluator / alone:6.2f} {metrics:16.3f}"
-            f" {metrics / single_trial_seconds:14.2f}"
-        )
+        print(f"{backbone} {size}x{size}: env alone {alone[0]:.0f} ({alone[1]:.0f})")
+        for label, rates in (("1 env", single), ("10 envs", batched), ("30 envs", evaluator)):
+            print(
+                f"  policy, {label}: {rates[0]:.0f} ({rates[1]:.0f}) steps/s, ratio {rates[0] / alone[0]:.2f}"
+                f" ({rates[1] / alone[1]:.2f})"
+            )
+        print(f"  metrics {metrics:.3f} s/trial, {metrics / single_trial_seconds:.2f} of the trial's drive time")
     print(f"limit: the env alone (ratio 1.0); metrics at {N_POINTS} points against the trial's own drive time")
 
 
