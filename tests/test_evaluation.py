@@ -21,6 +21,7 @@ from caril_policy.evaluation.closed_loop.experiment import (
 from caril_policy.evaluation.closed_loop.rollout import run_trials
 from caril_policy.evaluation.closed_loop.route_metrics import (
     SHAPE_METRICS,
+    frechet_and_dtw,
     resample_by_arc_length,
     route_similarity,
     trim_at_goal,
@@ -54,6 +55,17 @@ def test_route_similarity_is_zero_for_the_reference_and_measures_a_parallel_offs
     assert shifted["frechet"] == pytest.approx(1.0, rel=1e-6)
     assert shifted["dtw"] == pytest.approx(200.0, rel=1e-3)  # 200 matched points, 1 m apart
     assert shifted["area"] == pytest.approx(np.hypot(100, 50), rel=1e-3)  # length x 1 m
+
+
+@pytest.mark.parametrize(("n", "m"), [(100, 100), (40, 70), (9, 1), (1, 6), (2, 2)])
+def test_frechet_and_dtw_are_similaritymeasures_own_to_the_last_bit(n, m):
+    import similaritymeasures
+
+    rng = np.random.default_rng(n * 100 + m)
+    ideal, driven = rng.normal(size=(n, 2)).cumsum(axis=0), rng.normal(size=(m, 2)).cumsum(axis=0)
+    frechet, dtw = frechet_and_dtw(ideal, driven)
+    assert frechet == similaritymeasures.frechet_dist(ideal, driven)
+    assert dtw == similaritymeasures.dtw(ideal, driven)[0]
 
 
 def test_trim_at_goal_interpolates_the_crossing():
