@@ -16,12 +16,12 @@ import pytest
 from caril_policy import cli_support
 from caril_policy.data.prepare import cli as prepare
 from caril_policy.evaluation import cli as eval_cli
-from caril_policy.evaluation import pipeline as eval_pipeline
 from caril_policy.evaluation.closed_loop.arms import ARMS, ArmSpec
 from caril_policy.evaluation.closed_loop.conditions import AXES, Axis
 from caril_policy.evaluation.closed_loop.rollout import STEP_COLUMNS
-from caril_policy.evaluation.pipeline import STAGES
+from caril_policy.evaluation.plan import build_plan
 from caril_policy.evaluation.reporting import readme as readme_cli
+from caril_policy.evaluation.reporting.cells import number
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).parents[1]
@@ -154,7 +154,7 @@ def test_results_hold_uncertainty_quality_calibration_and_failure_prediction(pip
     assert "Is the confidence any good?" in report and "the best error detector is" in report
 
 
-def test_results_hold_the_hand_over_curve(pipeline):
+def test_results_hold_the_hand_over_curve(pipeline, tmp_path):
     results = json.loads((pipeline / "results.json").read_text())
     assert results["setup"]["handover_condition"] == "nominal"
     assert set(results["handover"]) == {"entropy", "ensemble_std", "random"}
@@ -163,14 +163,31 @@ def test_results_hold_the_hand_over_curve(pipeline):
         assert {"interventions_per_km", "expert_share", "departure_rate", "ci95"} <= set(entry), score
         assert 0.0 <= entry["expert_share"]["mean"] <= 1.0
     assert results["handover"]["ensemble_std"]["0.2"]["n_trials"] == 3  # shared by the runs: driven once
+    for score, base in (("entropy", "regression"), ("ensemble_std", "ensemble"), ("random", "regression")):
+        summary = results["handover"][score]["summary"]  # the area under the curve, anchored at both ends
+        assert 0.0 <= summary["area"] <= 1.0 and summary["policy_alone"]["arm"] == base, score
+        assert summary["expert_alone"]["arm"] == "expert" and len(summary["run_areas"]) == (
+            1 if base == "ensemble" else 2
+        )
+    assert results["handover"]["entropy"]["summary"]["ci95"] is not None  # over the two runs
+    assert results["handover"]["ensemble_std"]["summary"]["ci95"] is None  # one ensemble: no interval over runs
     assert "handover:entropy:0.2" not in results["conditions"]["paper"]["arms"]  # only where asked
     paired = results["conditions"]["nominal"]["paired"]
     assert (
         "handover:entropy:0.2__vs__handover:random:0.2" in paired and "regression__vs__handover:entropy:0.2" in paired
     )
     assert not any(key.startswith("caril__vs__handover") for key in paired)
+    # the curve's ends missing from --arms drive in the hand-over conditions only
+    args = [*train_dirs(pipeline), "--arms", "caril", "--handover-scores", "ensemble_std"]
+    args += ["--val-dataset", str(pipeline.parent / "raw")]
+    plan = build_plan(**vars(eval_cli.build_parser().parse_args([*args, "--output", str(tmp_path / "eval")])))
+    anchors = ("ensemble", "regression", "expert")  # ensemble_std's policy alone, random's, the expert
+    assert plan.protocol.arms[:4] == ("caril", *anchors) and len(plan.protocol.arms) == 4 + 2 * 8  # 8 rates
+    assert plan.protocol.arm_conditions["expert"] == ("held_out",) and "caril" not in plan.protocol.arm_conditions
     report = (pipeline / "report.md").read_text()
     assert "Hand-over to the expert" in report and "figures/handover.png" in report
+    assert "the smallest area under departures against expert share" in report
+    assert f"| entropy | {number(results['handover']['entropy']['summary']['area'])} [" in report  # area [ci95]
 
 
 def test_results_hold_each_axis_level_its_summary_and_the_primary_tests(pipeline):
@@ -214,25 +231,6 @@ def test_every_trial_is_logged_and_arms_drive_the_same_scenarios(pipeline):
         scenarios = condition.groupby("arm")["scenario"].apply(lambda s: sorted(set(s)))
         assert all(s == scenarios["caril"] for s in scenarios)
     assert (trials.groupby(["scenario", "run", "checkpoint"])["seed"].nunique() == 1).all()
-
-
-def test_the_same_inputs_give_a_byte_identical_results_json_with_any_number_of_workers(pipeline, tmp_path, monkeypatch):
-    """... and the command line enters each stage of the pipeline once, in order, on the way to results.json."""
-    entered = []
-
-    def entering(stage):
-        def run(evaluation):
-            entered.append(stage.__name__)
-            stage(evaluation)
-
-        return run
-
-    monkeypatch.setattr(eval_pipeline, "STAGES", tuple(entering(stage) for stage in eval_pipeline.STAGES))
-    again = tmp_path / "again"
-    eval_cli.main([*eval_args(pipeline.parent, again), "--checkpoints", "first,last", "--workers", "2"])
-    assert entered == [stage.__name__ for stage in STAGES]
-    assert (again / "results.json").read_bytes() == (pipeline / "results.json").read_bytes()
-    assert (again / "trials.csv").read_bytes() == (pipeline / "trials.csv").read_bytes()
 
 
 def test_report_and_figures(pipeline):

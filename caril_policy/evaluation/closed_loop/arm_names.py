@@ -15,12 +15,14 @@ ARM_NAMES = (
     "caril_disagreement",
     "caril_blend",
     "caril_learned_gate",
+    "caril_improved",
     "oracle_gate",
     "mc_dropout",
     "ensemble",
     "expert",
     "regression_only",
 )
+IMPROVED = "caril_improved"  # the rule chosen on the tune stream (evaluation.analysis.improved_choice)
 EXPERT = "expert"  # the world's own controller: the ceiling, driven once for all runs
 DEFAULT_ARMS = ("caril", "caril_expected", "regression")
 # Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
@@ -29,6 +31,11 @@ MC_PASSES = 10
 SHARED_RUN = "all_runs"  # the run name of a shared arm's trials
 HANDOVER = "handover"
 HANDOVER_SCORES = ("one_minus_max_p", "entropy", "disagreement", "mc_std", "ensemble_std", RANDOM_SCORE)
+
+
+def handover_base(score: str) -> str:
+    """The arm a hand-over on ``score`` falls back from (its policy alone: the curve's end at expert share 0)."""
+    return "ensemble" if score == "ensemble_std" else "regression"
 
 
 def handover_name(score: str, rate: float) -> str:

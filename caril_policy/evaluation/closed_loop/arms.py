@@ -31,8 +31,10 @@ from caril_policy.evaluation.closed_loop.arm_names import (  # noqa: F401  (re-e
     EXPERT,
     HANDOVER,
     HANDOVER_SCORES,
+    IMPROVED,
     MC_PASSES,
     SHARED_RUN,
+    handover_base,
     handover_name,
 )
 from caril_policy.evaluation.closed_loop.handover import DEFAULT_HOLD, RANDOM_SCORE, HandoverArm, threshold_for_rate
@@ -96,6 +98,7 @@ class ArmContext:
     validation: dict[str, np.ndarray] | None = None  # each score on the validation frames (hand-over thresholds)
     hold: int = DEFAULT_HOLD  # hand-over hold time [steps]
     policies: dict[str, LoadedLerobotPolicy] = field(default_factory=dict)  # --policy NAME -> this run's policy
+    improved: str | None = None  # the candidate arm chosen as the improved correction on the tune stream
 
 
 class Arm(Protocol):
@@ -303,6 +306,12 @@ def _fitted_rule(context: ArmContext, name: str) -> CorrectionRule:
     return CorrectionRule(name, gate=fit_gate(context.validation, edges, temperature))
 
 
+def _improved(context: ArmContext) -> Arm:
+    if context.improved is None:
+        raise ValueError(f"the {IMPROVED} arm drives the rule chosen on the tune stream (pass --improved-correction)")
+    return ARMS[context.improved].build(context)
+
+
 ARMS: dict[str, ArmSpec] = {
     spec.name: spec
     for spec in (
@@ -352,6 +361,13 @@ ARMS: dict[str, ArmSpec] = {
             needs="validation",
         ),
         ArmSpec(
+            IMPROVED,
+            "the improved correction: the rule beyond Algorithm 1 chosen on the tune stream before this evaluation "
+            "(--improved-correction; which one and how: results' improved_correction)",
+            _improved,
+            needs="improved",
+        ),
+        ArmSpec(
             "oracle_gate",
             "the head closer to the expert's steering at each state: the upper bound of a per-step choice "
             "(needs the expert: evaluation only)",
@@ -399,7 +415,7 @@ def _handover_spec(name: str) -> ArmSpec:
         raise ValueError(f"the target intervention rate in {name!r} must be in (0, 1)")
 
     def build(c: ArmContext) -> Arm:
-        if score == "ensemble_std":
+        if handover_base(score) == "ensemble":
             base = EnsembleArm(c.runs)
         else:
             base = CarilArm(c.loaded, False, mc_passes=c.mc_passes, monitor_mc=score == "mc_std")
