@@ -33,7 +33,12 @@ def _verdict(results: dict) -> str:
     if not all(tests):
         return f"not compared with both heads ({' and '.join(HEADS)} must both drive)"
     first, second = tests
-    shifted = [name for name in first if name != NOMINAL and name in second]
+    conditions = results["conditions"]
+    shifted = [  # the axes and the shifted conditions: neither level 0 nor the paper's fixed routes
+        name
+        for name in first
+        if name != NOMINAL and name in second and conditions.get(name, {}).get("suite") != "paper"
+    ]
     beats = [
         name
         for name in shifted
