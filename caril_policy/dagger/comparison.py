@@ -22,15 +22,16 @@ import pandas as pd
 from caril_policy.dagger.aggregated_dataset import read_round_record
 from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, setting
 from caril_policy.evaluation.analysis.statistics import (
+    ALPHA,
     adjust_family,
     hierarchical_bootstrap,
     paired_departures,
     run_aware_p,
+    significant,
     t_interval,
     tested_p,
 )
 from caril_policy.evaluation.reporting.plots import plot_departure_curves
-from caril_policy.evaluation.reporting.report import ALPHA
 
 FIGURE = "dagger.png"  # departures against expert labels
 BURDEN_FIGURE = "dagger_burden.png"  # departures against the expert's burden
@@ -177,10 +178,16 @@ def table(results: dict) -> list[str]:
     return lines
 
 
+def _departs_less(pair: dict, a: str, b: str) -> str | None:
+    """The strategy of the pair ``a__vs__b`` that departs significantly less (adjusted), or ``None``."""
+    if not significant(pair):
+        return None
+    return a if pair["lost"] < pair["rescued"] else b
+
+
 def _verdict(pair: dict, a: str, b: str) -> str:
-    if pair["p_adjusted"] >= ALPHA:
-        return "no significant difference"
-    return f"**{a if pair['lost'] < pair['rescued'] else b} departs less**"
+    less = _departs_less(pair, a, b)
+    return "no significant difference" if less is None else f"**{less} departs less**"
 
 
 def _pair_line(a: str, b: str, pair: dict, last: dict) -> str:
@@ -202,8 +209,7 @@ def _winner(results: dict, last: dict) -> str:
         a, b = key.split("__vs__")
         if best in (a, b):
             other = b if a == best else a
-            wins = pair["p_adjusted"] < ALPHA and (pair["lost"] < pair["rescued"]) == (a == best)
-            (beaten if wins else not_beaten).append(other)
+            (beaten if _departs_less(pair, a, b) == best else not_beaten).append(other)
     if not not_beaten:
         return f"**{best} wins**: it departs least and significantly less than every other strategy"
     return (
@@ -241,10 +247,9 @@ def findings(results: dict) -> list[str]:
     last = {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
     lines = [describe(results), ""]
     pairs = results["paired"]
-    sanity = pairs.get("bc__vs__dagger") or pairs.get("dagger__vs__bc")
+    sanity = next((key for key in ("dagger__vs__bc", "bc__vs__dagger") if key in pairs), None)
     if sanity is not None:
-        dagger_first = "dagger__vs__bc" in pairs
-        beats = sanity["p_adjusted"] < ALPHA and (sanity["lost"] < sanity["rescued"]) == dagger_first
+        beats = _departs_less(pairs[sanity], *sanity.split("__vs__")) == "dagger"
         lines.append(
             f"Sanity check (the literature: DAgger beats behaviour cloning at equal labels): "
             f"{'**dagger beats bc**' if beats else '**dagger does not beat bc significantly**'} "
@@ -261,10 +266,10 @@ def findings(results: dict) -> list[str]:
     changes = []
     for name, pair in results["against_start"].items():
         change = "fewer" if pair["lost"] < pair["rescued"] else "more" if pair["lost"] > pair["rescued"] else "as many"
-        significant = "significant" if pair["p_adjusted"] < ALPHA else "not significant"
+        verdict = "significant" if significant(pair) else "not significant"
         changes.append(
             f"{name} {last[name]['departures']}/{last[name]['n']} ({change}; adjusted p = "
-            f"{pair['p_adjusted']:.3g}, {significant})"
+            f"{pair['p_adjusted']:.3g}, {verdict})"
         )
     lines += ["", f"The starting checkpoints departed in {start['departures']}/{start['n']}; after the last round: "
               f"{'; '.join(changes)}."]  # fmt: skip

@@ -1,6 +1,14 @@
 """Table cells of the report and the README: numbers, intervals, rates, differences in points."""
 
 
+def departure_rate(results: dict, name: str, arm: str) -> float | None:
+    """An arm's departure rate in the condition ``name``, or its mean over the summary levels of the axis
+    ``name``; ``None`` where the arm did not drive."""
+    if name in results.get("axes", {}):
+        return results["axes"][name]["summary"].get(arm, {}).get("mean_departure_rate")
+    return results["conditions"].get(name, {}).get("arms", {}).get(arm, {}).get("departure_rate")
+
+
 def number(value) -> str:
     if value is None:
         return "–"

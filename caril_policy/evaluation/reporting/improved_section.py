@@ -4,6 +4,7 @@ whether it beats both heads by the primary run-aware tests (with the oracle gate
 from caril_policy.evaluation.analysis.statistics import significant
 from caril_policy.evaluation.closed_loop.arm_names import IMPROVED
 from caril_policy.evaluation.closed_loop.conditions import NOMINAL
+from caril_policy.evaluation.reporting.cells import departure_rate
 
 HEADS = ("caril", "classification_only")
 ORACLE = "oracle_gate"
@@ -20,12 +21,6 @@ def _how(choice: dict) -> str:
         f"scenarios per condition of {', '.join(choice['conditions'])}; no evaluation scenario) by {choice['rule']}: "
         f"{table}"
     )
-
-
-def _rate(results: dict, name: str, arm: str) -> float | None:
-    if name in results.get("axes", {}):
-        return results["axes"][name]["summary"].get(arm, {}).get("mean_departure_rate")
-    return results["conditions"].get(name, {}).get("arms", {}).get(arm, {}).get("departure_rate")
 
 
 def _verdict(results: dict) -> str:
@@ -62,10 +57,11 @@ def _verdict(results: dict) -> str:
             else f"; at level 0 ({NOMINAL}) no more than either (no significant excess)"
         )
     if ORACLE in results["arms"]:
+        rates = {name: [departure_rate(results, name, arm) for arm in (ORACLE, IMPROVED)] for name in shifted}
         room = [
-            f"{name} {100 * _rate(results, name, ORACLE):.0f}% (vs {100 * _rate(results, name, IMPROVED):.0f}%)"
-            for name in shifted
-            if _rate(results, name, ORACLE) is not None and _rate(results, name, IMPROVED) is not None
+            f"{name} {100 * oracle:.0f}% (vs {100 * improved:.0f}%)"
+            for name, (oracle, improved) in rates.items()
+            if oracle is not None and improved is not None
         ]
         said += f". The oracle gate (the head closer to the expert: an upper bound) departs {'; '.join(room)}"
     return said

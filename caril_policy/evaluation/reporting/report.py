@@ -13,7 +13,7 @@ from caril_policy.evaluation.analysis.statistics import ALPHA, CORRECTIONS, FAMI
 from caril_policy.evaluation.closed_loop.arm_names import driving_arms, is_handover, policy_arms
 from caril_policy.evaluation.closed_loop.handover import RANDOM_SCORE
 from caril_policy.evaluation.reporting.axes_section import axes_section
-from caril_policy.evaluation.reporting.cells import interval, number, points, rate_cell
+from caril_policy.evaluation.reporting.cells import departure_rate, interval, number, points, rate_cell
 from caril_policy.evaluation.reporting.explain_section import explain_section
 from caril_policy.evaluation.reporting.improved_section import improved_lines
 
@@ -72,19 +72,13 @@ def paired_table(conditions: dict, first: str | None = None, handover: bool = Fa
     return lines
 
 
-def _rates(results: dict, name: str, arm: str) -> float:
-    """An arm's departure rate in a condition, or its mean over an axis' summary levels."""
-    if name in results.get("axes", {}):
-        return results["axes"][name]["summary"][arm]["mean_departure_rate"]
-    return results["conditions"][name]["arms"][arm]["departure_rate"]
-
-
 def _test_numbers(results: dict, name: str, a: str, b: str, test: dict) -> str:
     where = f"{name} (mean over its levels)" if name in results.get("axes", {}) else name
     difference = points({"mean": test["difference"], "ci95": test["ci95"]})
+    rate_a, rate_b = (departure_rate(results, name, arm) for arm in (a, b))
     return (
-        f"{where} ({100 * _rates(results, name, a):.0f}% vs {100 * _rates(results, name, b):.0f}%, difference "
-        f"{difference}, adjusted p = {test['p_adjusted']:.2g})"
+        f"{where} ({100 * rate_a:.0f}% vs {100 * rate_b:.0f}%, difference {difference}, adjusted p = "
+        f"{test['p_adjusted']:.2g})"
     )
 
 
