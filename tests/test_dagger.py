@@ -39,6 +39,7 @@ CONFIDENCE = "confidence:one_minus_max_p"
 HG_DAGGER = "hg_dagger:one_minus_max_p"
 STRATEGIES = ("bc", "dagger", HG_DAGGER, CONFIDENCE, "random")
 BUDGET = 30
+COPIES = 2  # --label-copies: each round's labels join the aggregate twice
 
 
 def run(command: str, *args, env=None, check=True) -> subprocess.CompletedProcess:
@@ -68,8 +69,8 @@ def dagger_args(work: Path, output: Path, strategies: str) -> list:
     return [
         "--checkpoint", work / "train", "--dataset", work / "prepared" / "train", "--val-dataset", work / "val",
         "--output", output, "--strategies", strategies, "--rounds", 1, "--labels-per-round", BUDGET,
-        "--scenarios-per-round", 2, "--steps-per-round", 2, "--eval-scenarios", 2, "--max-steps", 40,
-        "--mc-passes", 3,
+        "--label-copies", COPIES, "--scenarios-per-round", 2, "--steps-per-round", 2, "--eval-scenarios", 2,
+        "--max-steps", 40, "--mc-passes", 3,
     ]  # fmt: skip
 
 
@@ -113,15 +114,18 @@ def test_a_round_trains_from_scratch_on_every_frame_of_the_aggregate_with_mirror
     labels = LeRobotDataset("local/labels", root=round_dir / "labels")
     base = LeRobotDataset("local/base", root=trained / "prepared" / "train")
     record = json.loads((round_dir / "dataset" / "meta" / "caril.json").read_text())["dagger"]["rounds"][0]
-    assert dataset.meta.total_frames == base.meta.total_frames + 2 * record["labels"]  # each label and its mirror
-    assert dataset.meta.total_episodes == base.meta.total_episodes + labels.meta.total_episodes
-    assert record["sampler"].startswith("uniform")
+    # each label and its mirror, COPIES times (the round's weight in the uniform sampler)
+    assert dataset.meta.total_frames == base.meta.total_frames + COPIES * 2 * record["labels"]
+    assert dataset.meta.total_episodes == base.meta.total_episodes + COPIES * labels.meta.total_episodes
+    assert record["label_copies"] == COPIES and f"appended {COPIES} times" in record["sampler"]
+    training = json.loads((compared / "results.json").read_text())["training"]
+    assert training["label_copies"] == COPIES and training["sampler"] == record["sampler"]
     provenance = {DAGGER_ROUND_KEY, DAGGER_SCORE_KEY, DAGGER_EXPERT_KEY}
     assert provenance <= set(dataset.meta.features) and provenance <= set(dataset.meta.stats)
     assert not any(key.startswith("observation.") for key in provenance)
     columns = read_columns(round_dir / "dataset", [DAGGER_ROUND_KEY, DAGGER_SCORE_KEY, DAGGER_EXPERT_KEY])
     added = columns[DAGGER_ROUND_KEY].reshape(-1) == 1
-    assert added.sum() == 2 * record["labels"] and not added[: base.meta.total_frames].any()
+    assert added.sum() == COPIES * 2 * record["labels"] and not added[: base.meta.total_frames].any()
     assert np.isnan(columns[DAGGER_SCORE_KEY].reshape(-1)[~added]).all()
     assert columns[DAGGER_EXPERT_KEY].reshape(-1)[~added].all()
     scores = columns[DAGGER_SCORE_KEY].reshape(-1)[added]
@@ -173,7 +177,8 @@ def test_random_and_confidence_label_different_states_of_the_same_visits(compare
 
 def _settings(target: str, seed: int) -> Settings:
     return Settings(
-        runs=(), dataset="", val_dataset=None, strategies=("bc",), rounds=3, budget=1, scenarios_per_round=10,
+        runs=(), dataset="", val_dataset=None, strategies=("bc",), rounds=3, budget=1, label_copies=1,
+        scenarios_per_round=10,
         target=target, training="from_scratch", steps=None, warm_start_lr=1e-4, warm_start_epochs=1.0,
         eval_scenarios=30, handover_rate=0.1, hold=10, mc_passes=2, max_steps=None, seed=seed,
     )  # fmt: skip
@@ -250,6 +255,7 @@ def test_strategies_choose_their_labels():
     [
         (("--strategies", "dagger,nope"), "unknown strategy 'nope'"),
         (("--rounds", 0), "--rounds must be at least 1"),
+        (("--label-copies", 0), "--label-copies must be at least 1"),
         (("--target", "paper"), "--target 'paper' drives the paper's fixed routes"),
         (("--training", "fast"), "unknown --training 'fast'"),
         (("--handover-rate", 1.5), "--handover-rate must be in"),

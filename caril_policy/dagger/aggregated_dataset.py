@@ -149,12 +149,13 @@ def read_round_record(labels: Path) -> dict:
 
 
 def append(previous: Path, labels: Path, output: Path, repo_id: str, record: dict) -> None:
-    """``previous`` + the episodes of ``labels`` at ``output`` (LeRobot's ``aggregate_datasets``), with
-    ``record`` (this round's settings and counts) added to the ``dagger`` record of ``meta/caril.json``."""
+    """``previous`` + the episodes of ``labels``, ``record["label_copies"]`` times, at ``output`` (LeRobot's
+    ``aggregate_datasets``), with ``record`` (this round's settings and counts) added to the ``dagger`` record
+    of ``meta/caril.json``."""
 
     staging = _staging(output)
     meta = read_caril_metadata(previous)
-    sources = [previous, labels]
+    sources = [previous] + [labels] * record["label_copies"]
     if record["labels"] == 0:  # nothing labelled: the previous dataset again, with this round's record
         shutil.copytree(previous, staging)
         meta["dagger"]["rounds"].append(record)

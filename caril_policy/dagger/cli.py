@@ -64,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--labels-per-round", type=int, default=500, help="expert labels each round may add")
     parser.add_argument("--scenarios-per-round", type=int, default=8, help="new roads driven each round")
     parser.add_argument(
+        "--label-copies",
+        type=int,
+        default=1,
+        help="times each round's labels (with their mirrored copies) join the aggregate: their weight in "
+        "lerobot-train's uniform sampling (LeRobot 0.6.1's sampler takes no weights); the labels count once",
+    )
+    parser.add_argument(
         "--target",
         default="held_out",
         help="the condition deployed on (rounds drive its adapt stream, evaluation its eval stream): a condition "

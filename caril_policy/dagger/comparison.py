@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from caril_policy.dagger.aggregated_dataset import read_round_record
-from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, setting
+from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, sampler, setting
 from caril_policy.evaluation.analysis.statistics import (
     ALPHA,
     adjust_family,
@@ -89,6 +89,7 @@ def _training(settings: Settings) -> dict:
     """results.json's ``training``: the mode and its settings (the base recipe of the first run)."""
     recipe = base_recipe(settings.runs[0][1])
     entry = {"mode": settings.training, "steps_per_round": settings.steps, "batch_size": recipe["batch_size"]}
+    entry |= {"label_copies": settings.label_copies, "sampler": sampler(settings.label_copies)}
     if settings.training == "from_scratch":
         rule = "the base run's steps (at least one pass over the aggregate), learning rate and seed; a fresh network"
         return entry | {"rule": rule, "base_steps": recipe["steps"], "seed": "the base run's"}
@@ -232,6 +233,9 @@ def describe(results: dict) -> str:
         steps = training["steps_per_round"] or training["base_steps"]
         how = f"from_scratch (a fresh network, the base run's recipe: {steps} steps or one pass if more"
     how += f", batch {training['batch_size']})"
+    copies = training.get("label_copies", 1)  # results written before --label-copies: 1
+    if copies > 1:
+        how += f", each round's labels weighted {copies}x (appended that many times)"
     return (
         f"Setting: {where} ({target['description']}); {settings['rounds']} round(s) of "
         f"{settings['scenarios_per_round']} roads of its adapt stream with at most {settings['budget']} expert labels "

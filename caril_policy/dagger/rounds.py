@@ -6,10 +6,11 @@ The setting: the policy is deployed on a target condition (``--target``: a shift
 A round ``r`` of a strategy from a run's checkpoint: (1) drive the round's ``scenarios_per_round`` roads of
 the target's ``adapt`` stream in the target's world (the same roads for every strategy and run) and (2)
 label at most ``budget`` of the visited states with the expert (:mod:`caril_policy.dagger.strategies`),
-each with its mirrored copy as caril-prepare makes them -> ``labels/``; (3) append them to the previous
-round's dataset -> ``dataset/``; (4) train on the whole aggregate with lerobot-train (:func:`training_plan`:
-``from_scratch`` with the base run's recipe, or ``warm_start`` from the last checkpoint) -> ``train/``; (5)
-evaluate the new checkpoint on the target's evaluation scenarios (its ``eval`` stream, never driven by a
+each with its mirrored copy as caril-prepare makes them -> ``labels/``; (3) append them (``label_copies``
+times: the round's weight in lerobot-train's uniform sampling) to the previous round's dataset ->
+``dataset/``; (4) train on the whole aggregate with lerobot-train (:func:`training_plan`: ``from_scratch``
+with the base run's recipe, or ``warm_start`` from the last checkpoint) -> ``train/``; (5) evaluate the new
+checkpoint on the target's evaluation scenarios (its ``eval`` stream, never driven by a
 round) -> ``eval.json``.
 Each stage's output appears (by rename) only when it is complete, so ``--resume`` reruns the first
 missing stage and everything after it; a stage's inputs are the previous stages' files, so a resumed
@@ -52,9 +53,15 @@ from caril_policy.json_values import to_jsonable
 
 STREAM = "adapt"  # the scenario stream of the rounds' roads (recording and evaluation have their own)
 TRAINING = ("from_scratch", "warm_start")
-SAMPLER = "uniform over every frame of the aggregate (LeRobot's shuffled loader; no weighting of rounds)"
 EVAL_ARM = "caril"
 TEST_INTERRUPT_ENV = "CARIL_DAGGER_TEST_INTERRUPT"  # "<strategy>:<round>:<stage>": SIGKILL after that stage
+
+
+def sampler(copies: int) -> str:
+    """How lerobot-train draws a round's aggregate: LeRobot's shuffled loader, uniform over its frames (0.6.1's
+    ``EpisodeAwareSampler`` takes no weights), so ``copies`` of each round's labels weight them ``copies`` times."""
+    weighting = "no weighting of rounds" if copies == 1 else f"each round's labels appended {copies} times"
+    return f"uniform over every frame of the aggregate (LeRobot's shuffled loader; {weighting})"
 
 
 @dataclass(frozen=True)
@@ -67,6 +74,7 @@ class Settings:
     strategies: tuple[str, ...]
     rounds: int
     budget: int  # expert labels per round
+    label_copies: int  # how many times each round's labels (with their mirrored copies) join the aggregate
     scenarios_per_round: int
     target: str  # the condition deployed on: the rounds' roads and the evaluation
     training: str  # one of TRAINING
@@ -361,7 +369,8 @@ def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name:
     if not (here / "dataset").exists():
         record = read_round_record(here / "labels")
         previous = dataset_of(output, run[0], name, r - 1)
-        append(previous, here / "labels", here / "dataset", repo_id, record | {"sampler": SAMPLER})
+        weighting = {"label_copies": settings.label_copies, "sampler": sampler(settings.label_copies)}
+        append(previous, here / "labels", here / "dataset", repo_id, record | weighting)
         _interrupt(name, r, "dataset")
     if not (here / "train").exists():
         frames = json.loads((here / "dataset" / "meta" / "info.json").read_text())["total_frames"]
@@ -369,7 +378,7 @@ def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name:
         log(f"{what}: lerobot-train {settings.training}, {plan['steps']} steps on {frames} frames ...")
         warm = settings.seed + 1000 * run_index + r
         seed = base_recipe(run[1])["seed"] if settings.training == "from_scratch" else warm
-        _write_json(here / "training.json", plan | {"seed": seed, "sampler": SAMPLER})
+        _write_json(here / "training.json", plan | {"seed": seed, "sampler": sampler(settings.label_copies)})
         train_round(
             plan, checkpoint_of(output, run, name, r - 1), run[1], here / "dataset", here / "train", repo_id, seed
         )

@@ -62,6 +62,7 @@ def build_settings(
     strategies: str,
     rounds: int,
     labels_per_round: int,
+    label_copies: int,
     scenarios_per_round: int,
     steps_per_round: int | None,
     target: str,
@@ -92,6 +93,7 @@ def build_settings(
     for flag, value in (
         ("--rounds", rounds),
         ("--labels-per-round", labels_per_round),
+        ("--label-copies", label_copies),
         ("--scenarios-per-round", scenarios_per_round),
         ("--steps-per-round", 1 if steps_per_round is None else steps_per_round),
         ("--eval-scenarios", eval_scenarios),
@@ -140,6 +142,7 @@ def build_settings(
         strategies=strategies,
         rounds=rounds,
         budget=labels_per_round,
+        label_copies=label_copies,
         scenarios_per_round=scenarios_per_round,
         target=target,
         training=training,
