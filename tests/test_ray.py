@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -56,13 +57,16 @@ def ray_address(tmp_path_factory):
     """The address of a Ray head started here with 2 CPUs, stopped (with its workers) after. Ray replaces
     127.0.0.1 by the machine's address unless it is told this is no cluster (its setting for laptops,
     ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``): then the head, its workers and the commands' drivers listen on
-    127.0.0.1 only. Every port is a free one, not Ray's fixed defaults."""
+    127.0.0.1 only. Every port is a free one, not Ray's fixed defaults. The cluster takes a fresh token (Ray's
+    token authentication, the default for every cluster since Ray 2.61), which every command run here sends."""
     pytest.importorskip("ray", reason=f"the Ray tests need the ray extra: {INSTALL}")
     port, client, agent = (free_port() for _ in range(3))
     log = (tmp_path_factory.mktemp("ray") / "head.log").open("w")
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # for the head and every command run here
         patch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+        patch.setenv("RAY_AUTH_MODE", "token")
+        patch.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
         head = subprocess.Popen(
             [str(BIN / "ray"), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
              f"--ray-client-server-port={client}", f"--dashboard-agent-listen-port={agent}", "--num-cpus=2",
