@@ -241,6 +241,8 @@ def test_rules_reach_results_and_report_and_the_tune_streams_choice_is_the_impro
     assert set(choice["candidates"]) == set(CANDIDATES) and choice["conditions"] == ["nominal"]
     rank = {arm: (c["departure_rate"], c["mean_abs_action_error"]) for arm, c in choice["candidates"].items()}
     assert rank[choice["chosen"]] == min(rank.values()) and f"chooses **{choice['chosen']}**" in report
+    for arm, c in choice["candidates"].items():  # counts, so a tie-break a rounded rate hides can be checked
+        assert f"{arm} departed in {round(c['departure_rate'] * c['n_trials'])} of {c['n_trials']} trials" in report
 
     chosen = choice["chosen"]
     evaluated = _eval(

@@ -2,18 +2,17 @@
 whether it beats both heads by the primary run-aware tests (with the oracle gate's rates: the room there was)."""
 
 from caril_policy.evaluation.analysis.statistics import significant
-from caril_policy.evaluation.closed_loop.arm_names import IMPROVED
+from caril_policy.evaluation.closed_loop.arm_names import IMPROVED, ORACLE
 from caril_policy.evaluation.closed_loop.conditions import NOMINAL
 from caril_policy.evaluation.reporting.cells import departure_rate
 
 HEADS = ("caril", "classification_only")
-ORACLE = "oracle_gate"
 
 
 def _how(choice: dict) -> str:
     table = "; ".join(
-        f"{arm} {100 * c['departure_rate']:.0f}% of {c['n_trials']} trials (mean |action − expert| "
-        f"{c['mean_abs_action_error']:.3f})"
+        f"{arm} departed in {round(c['departure_rate'] * c['n_trials'])} of {c['n_trials']} trials "
+        f"({100 * c['departure_rate']:.1f}%; mean |action − expert| {c['mean_abs_action_error']:.3f})"
         for arm, c in choice["candidates"].items()
     )
     return (
