@@ -31,6 +31,8 @@ DAGGER_TARGET ?= held_out
 DAGGER_TRAINING ?= warm_start
 DAGGER_ROUNDS ?= 2
 DAGGER_LABELS ?= 500
+# Each round's labels join the aggregate this many times (their weight in lerobot-train's uniform sampling).
+DAGGER_LABEL_COPIES ?= 1
 DAGGER_ROADS ?= 8
 # Training steps per round; empty: the training mode's rule (from_scratch: the base run's; warm_start: 2 passes).
 DAGGER_STEPS ?=
@@ -42,7 +44,6 @@ TRAIN_DIRS = $(foreach run,$(RUN_SEEDS),--train-dir $(DEMO_DIR)/train/seed_$(run
 # With ACT_STEPS > 0: LeRobot's ACT (configs/train_act.json) trained per seed for ACT_STEPS steps, the arm "act";
 # its training seconds go to timing.json as "train_act" (inside "train").
 ACT_STEPS ?= 0
-EXPERIMENT_ACT_STEPS ?= 300
 ACT_EVAL = $(if $(filter-out 0,$(ACT_STEPS)),$(foreach run,$(RUN_SEEDS),--policy act=$(DEMO_DIR)/train_act/seed_$(run)))
 REGRESSION_ONLY_EVAL = $(if $(filter 1,$(DEMO_REGRESSION_ONLY)),$(foreach run,$(RUN_SEEDS),--regression-only-dir \
 	$(DEMO_DIR)/train_regression_only/seed_$(run)))
@@ -132,18 +133,28 @@ dagger: $(STAMP)
 		--dataset $(DEMO_DIR)/prepared/train \
 		--val-dataset $(DEMO_DIR)/val --output $(DEMO_DIR)/dagger --strategies $(DAGGER_STRATEGIES) \
 		--target $(DAGGER_TARGET) --training $(DAGGER_TRAINING) \
-		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) --scenarios-per-round $(DAGGER_ROADS) \
+		--rounds $(DAGGER_ROUNDS) --labels-per-round $(DAGGER_LABELS) \
+		--label-copies $(DAGGER_LABEL_COPIES) --scenarios-per-round $(DAGGER_ROADS) \
 		$(if $(DAGGER_STEPS),--steps-per-round $(DAGGER_STEPS)) --eval-scenarios $(DEMO_SCENARIOS) --overwrite \
 		$(DEMO_EXECUTOR)
 
-# The bigger experiment (5 runs, every shift axis with 50 scenarios per level, every arm, the regression_only
-# configuration).
+# The bigger experiment: 5 runs, every shift axis with 50 scenarios per level (31 conditions), the arms of the
+# primary comparisons (caril, regression, classification_only, caril_improved) and the expert: 80 min on 2 cores
+# (README, its experiment block; benchmarks/README.md, "What make experiment costs"). Each extra arm adds ~14 min
+# there, the hand-over sweep ~10 min a score. Opt in with
+# EXPERIMENT_ARMS=$(EXPERIMENT_ARMS),oracle_gate,... (the secondary arms: caril_disagreement, caril_blend,
+# caril_learned_gate, caril_expected, caril_calibrated, mc_dropout, ensemble), EXPERIMENT_HANDOVER="--handover-scores
+# one_minus_max_p,disagreement" (all 8 rates) and EXPERIMENT_ACT_STEPS=300 (LeRobot's ACT, 5 runs: ~25 min of
+# training and an estimated 45-70 min of driving, over the 2 h: its ResNet-18 costs ~5.7 ms an image on one
+# thread, pilotnet ~0.36 ms).
 EXPERIMENT_CONDITIONS ?= curvature,lane_width,disturbance,lighting,blur,noise,occlusion,held_out,paper
+EXPERIMENT_ARMS ?= caril,regression,classification_only,caril_improved,expert
+EXPERIMENT_ACT_STEPS ?= 0
+EXPERIMENT_HANDOVER ?=
 experiment:
 	$(MAKE) demo DEMO_DIR=outputs/experiment DEMO_EPISODES=200 DEMO_STEPS=2000 DEMO_RUNS=5 DEMO_SCENARIOS=50 \
-		DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) \
-		DEMO_REGRESSION_ONLY=1 DEMO_ARMS=$(DEMO_ARMS),caril_disagreement,caril_blend,caril_learned_gate,caril_expected,caril_calibrated,mc_dropout,ensemble,regression_only ACT_STEPS=$(EXPERIMENT_ACT_STEPS) \
-		DEMO_HANDOVER="--handover-scores one_minus_max_p,entropy,disagreement,mc_std,ensemble_std"
+		DEMO_TUNE_SCENARIOS=5 DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) DEMO_ARMS=$(EXPERIMENT_ARMS) \
+		ACT_STEPS=$(EXPERIMENT_ACT_STEPS) DEMO_HANDOVER="$(EXPERIMENT_HANDOVER)"
 
 # Its data aggregation comparison, from all 5 runs of make experiment.
 experiment-dagger:

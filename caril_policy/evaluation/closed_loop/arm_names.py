@@ -24,6 +24,7 @@ ARM_NAMES = (
 )
 IMPROVED = "caril_improved"  # the rule chosen on the tune stream (evaluation.analysis.improved_choice)
 EXPERT = "expert"  # the world's own controller: the ceiling, driven once for all runs
+ORACLE = "oracle_gate"  # the head closer to the expert's steering: the upper bound of a gate, reported only
 DEFAULT_ARMS = ("caril", "caril_expected", "regression")
 # Names the results of the first caril-eval versions used for the CARIL pair; kept as aliases.
 ALIASES = {"with_correction": "caril", "without_correction": "regression"}

@@ -7,8 +7,9 @@
 the committed record ``docs/results/NAME/`` (``eval/results.json``, ``timing.json``, the figures) and,
 where ``make dagger`` ran, ``dagger/results.json`` with its figure into the record named after its make
 target (``dagger`` for the demo, ``NAME-dagger`` otherwise). Everything is then written from the records:
-a page ``docs/results/RECORD.md`` per record (full tables, every figure) and the README's block between
-``<!-- results:headline:begin -->`` and ``<!-- results:headline:end -->`` from the demo's record. A page
+a page ``docs/results/RECORD.md`` per record (full tables, every figure), the README's block between
+``<!-- results:headline:begin -->`` and ``<!-- results:headline:end -->`` from the demo's record and its
+``results:experiment`` block from the experiment's. A page
 without a record is left as it is; ``tests/test_readme.py`` checks that the committed README and pages
 equal what the records give.
 """
@@ -24,15 +25,17 @@ from caril_policy.dagger.comparison import FIGURE as DAGGER_FIGURE
 from caril_policy.dagger.comparison import findings as dagger_findings
 from caril_policy.dagger.comparison import table as dagger_table
 from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
-from caril_policy.evaluation.closed_loop.arm_names import EXPERT, driving_arms
+from caril_policy.evaluation.closed_loop.arm_names import EXPERT, ORACLE, driving_arms
 from caril_policy.evaluation.reporting.axes_section import axes_section, axes_summary_table
 from caril_policy.evaluation.reporting.explain_section import explain_section
+from caril_policy.evaluation.reporting.improved_section import improved_lines
 from caril_policy.evaluation.reporting.report import (
     calibration_table,
     departures_table,
     handover_findings,
     handover_table,
     paired_table,
+    primary_findings,
     runs_table,
     spread_line,
     summary,
@@ -42,6 +45,7 @@ from caril_policy.evaluation.reporting.report import (
 RESULTS = Path("docs") / "results"
 HEADLINE = "headline"  # the README block
 HEADLINE_RUN = "demo"  # the run whose record the README's headline shows
+EXPERIMENT_RUN = "experiment"  # the run whose record the README's experiment block shows
 HEADLINE_FIGURES = ("departures.png", "axis_*.png")  # patterns in the record
 
 
@@ -150,6 +154,24 @@ def headline(record: Path, readme_dir: Path) -> str:
         ),
         "",
         f"Every arm, pair, run and figure: [{page}]({page}).",
+    ]
+    return "\n".join(lines)
+
+
+def experiment_block(record: Path, readme_dir: Path) -> str:
+    """The README's experiment block: its setup and wall time, each axis' mean departure rate of the key arms
+    and the oracle gate, the primary comparisons and the improved correction's verdict, the link to its page."""
+    results, timing = _load(record, "results.json"), _load(record, "timing.json")
+    arms = key_arms(results) + ([ORACLE] if ORACLE in results["arms"] else [])
+    page = (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
+    lines = [
+        _setup_line(record.name, results, timing),
+        "",
+        *_axes_lines(results, arms),
+        *primary_findings(results),
+        *improved_lines(results),
+        "",
+        f"Every condition, arm, pair and figure: [{page}]({page}).",
     ]
     return "\n".join(lines)
 
@@ -267,8 +289,13 @@ def generated(readme: Path) -> dict[Path, str]:
         page = results_page if "setup" in _load(record, "results.json") else dagger_page
         files[results / f"{record.name}.md"] = page(record)
     demo = results / HEADLINE_RUN
+    text = readme.read_text()
     if (demo / "results.json").is_file():
-        files[readme] = replace_block(readme.read_text(), HEADLINE, headline(demo, readme.parent), readme)
+        text = replace_block(text, HEADLINE, headline(demo, readme.parent), readme)
+    experiment = results / EXPERIMENT_RUN
+    if (experiment / "results.json").is_file():
+        text = replace_block(text, EXPERIMENT_RUN, experiment_block(experiment, readme.parent), readme)
+    files[readme] = text
     return files
 
 
