@@ -139,16 +139,16 @@ dagger: $(STAMP)
 		$(DEMO_EXECUTOR)
 
 # The bigger experiment: 5 runs, every shift axis with 50 scenarios per level (31 conditions), the arms of the
-# primary comparisons (caril, regression, classification_only, caril_improved) and the expert: 80 min on 2 cores
-# (README, its experiment block; benchmarks/README.md, "What make experiment costs"). Each extra arm adds ~14 min
-# there, the hand-over sweep ~10 min a score. Opt in with
-# EXPERIMENT_ARMS=$(EXPERIMENT_ARMS),oracle_gate,... (the secondary arms: caril_disagreement, caril_blend,
+# primary comparisons (caril, regression, classification_only, caril_improved), the expert (the ceiling) and the
+# oracle gate (the room a gate has): README, its experiment block, for the wall time on 2 cores;
+# benchmarks/README.md, "What make experiment costs". Each extra arm adds ~14 min there, the hand-over sweep
+# ~10 min a score. Opt in with EXPERIMENT_ARMS=$(EXPERIMENT_ARMS),... (the secondary arms: caril_disagreement, caril_blend,
 # caril_learned_gate, caril_expected, caril_calibrated, mc_dropout, ensemble), EXPERIMENT_HANDOVER="--handover-scores
 # one_minus_max_p,disagreement" (all 8 rates) and EXPERIMENT_ACT_STEPS=300 (LeRobot's ACT, 5 runs: ~25 min of
 # training and an estimated 45-70 min of driving, over the 2 h: its ResNet-18 costs ~5.7 ms an image on one
 # thread, pilotnet ~0.36 ms).
 EXPERIMENT_CONDITIONS ?= curvature,lane_width,disturbance,lighting,blur,noise,occlusion,held_out,paper
-EXPERIMENT_ARMS ?= caril,regression,classification_only,caril_improved,expert
+EXPERIMENT_ARMS ?= caril,regression,classification_only,caril_improved,expert,oracle_gate
 EXPERIMENT_ACT_STEPS ?= 0
 EXPERIMENT_HANDOVER ?=
 experiment:
@@ -156,9 +156,10 @@ experiment:
 		DEMO_TUNE_SCENARIOS=5 DEMO_CONDITIONS=$(EXPERIMENT_CONDITIONS) DEMO_ARMS=$(EXPERIMENT_ARMS) \
 		ACT_STEPS=$(EXPERIMENT_ACT_STEPS) DEMO_HANDOVER="$(EXPERIMENT_HANDOVER)"
 
-# Its data aggregation comparison, from all 5 runs of make experiment.
+# Its data aggregation comparison, from all 5 runs of make experiment (it needs their training stage only):
+# make dagger's strategies, rounds and training on 50 evaluation scenarios of the target per run.
 experiment-dagger:
-	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=100 DAGGER_ROUNDS=3
+	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=50
 
 # Regenerate the README's headline results and docs/results/ from the demo's and the experiment's outputs
 # (copied into their committed records docs/results/<run>/), or from those records alone.

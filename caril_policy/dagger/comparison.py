@@ -170,11 +170,10 @@ def table(results: dict) -> list[str]:
     ]
     for name, entry in results["strategies"].items():
         for r in entry["rounds"]:
-            low, high = r["ci95"]
             per_run = " / ".join(f"{100 * rate:.0f}%" for rate in r["per_run"].values())
             lines.append(
                 f"| {name} | {r['round']} | {r['labels']:.0f} | {r['expert_burden']:.0f} | {r['departures']}/{r['n']} "
-                f"| {100 * r['departure_rate']:.0f}% ({100 * low:.0f}-{100 * high:.0f}%) | {per_run} |"
+                f"| {_rate(r)} | {per_run} |"
             )
     return lines
 
@@ -245,12 +244,14 @@ def describe(results: dict) -> str:
     )
 
 
-def findings(results: dict) -> list[str]:
-    """In words: the setting, the sanity check (dagger against bc), which strategy wins, every pair of the last
-    round and every strategy against the starting checkpoints (Benjamini-Hochberg over all these tests)."""
-    last = {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
-    lines = [describe(results), ""]
-    pairs = results["paired"]
+def _last(results: dict) -> dict:
+    return {name: entry["rounds"][-1] for name, entry in results["strategies"].items()}
+
+
+def verdicts(results: dict) -> list[str]:
+    """The answers in words: the sanity check (dagger against bc, where both ran) and which strategy wins after
+    the last round (Benjamini-Hochberg over every test of the run)."""
+    last, pairs, lines = _last(results), results["paired"], []
     sanity = next((key for key in ("dagger__vs__bc", "bc__vs__dagger") if key in pairs), None)
     if sanity is not None:
         beats = _departs_less(pairs[sanity], *sanity.split("__vs__")) == "dagger"
@@ -261,8 +262,41 @@ def findings(results: dict) -> list[str]:
             f"{last['bc']['n']})."
         )
     n_tests = len(pairs) + sum(len(e["rounds"]) - 1 for e in results["strategies"].values())
-    lines += [
-        f"After the last round ({n_tests} paired tests at {ALPHA}, Benjamini-Hochberg): {_winner(results, last)}.",
+    lines.append(
+        f"After the last round ({n_tests} paired tests at {ALPHA}, Benjamini-Hochberg): {_winner(results, last)}."
+    )
+    return lines
+
+
+def last_round_table(results: dict) -> list[str]:
+    """Each strategy after its last round (and the starting checkpoints): labels and expert burden per run,
+    departures pooled over runs with their run-aware interval."""
+    start = results["initial"]
+    lines = [
+        "| strategy | labels per run | expert burden per run | departures | rate (95% CI, runs then scenarios) |",
+        "|---|---|---|---|---|",
+        f"| start (no round) | 0 | 0 | {start['departures']}/{start['n']} | {_rate(start)} |",
+    ]
+    for name, r in _last(results).items():
+        lines.append(
+            f"| {name} | {r['labels']:.0f} | {r['expert_burden']:.0f} | {r['departures']}/{r['n']} | {_rate(r)} |"
+        )
+    return lines
+
+
+def _rate(entry: dict) -> str:
+    low, high = entry["ci95"]
+    return f"{100 * entry['departure_rate']:.0f}% ({100 * low:.0f}-{100 * high:.0f}%)"
+
+
+def findings(results: dict) -> list[str]:
+    """In words: the setting, the sanity check (dagger against bc), which strategy wins, every pair of the last
+    round and every strategy against the starting checkpoints (Benjamini-Hochberg over all these tests)."""
+    last, pairs = _last(results), results["paired"]
+    lines = [
+        describe(results),
+        "",
+        *verdicts(results),
         "",
         *(_pair_line(*key.split("__vs__"), pair, last) for key, pair in pairs.items()),
     ]

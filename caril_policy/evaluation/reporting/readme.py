@@ -23,6 +23,7 @@ from pathlib import Path
 from caril_policy.dagger.comparison import BURDEN_FIGURE as DAGGER_BURDEN_FIGURE
 from caril_policy.dagger.comparison import FIGURE as DAGGER_FIGURE
 from caril_policy.dagger.comparison import findings as dagger_findings
+from caril_policy.dagger.comparison import last_round_table, verdicts
 from caril_policy.dagger.comparison import table as dagger_table
 from caril_policy.evaluation.analysis.statistics import CORRECTIONS, FAMILIES, PRIMARY_PAIRS
 from caril_policy.evaluation.closed_loop.arm_names import EXPERT, ORACLE, driving_arms
@@ -46,6 +47,7 @@ RESULTS = Path("docs") / "results"
 HEADLINE = "headline"  # the README block
 HEADLINE_RUN = "demo"  # the run whose record the README's headline shows
 EXPERIMENT_RUN = "experiment"  # the run whose record the README's experiment block shows
+DAGGER = "dagger"  # the README block of the data aggregation records (make dagger, make experiment-dagger)
 HEADLINE_FIGURES = ("departures.png", "axis_*.png")  # patterns in the record
 
 
@@ -176,6 +178,28 @@ def experiment_block(record: Path, readme_dir: Path) -> str:
     return "\n".join(lines)
 
 
+def dagger_block(records: list[Path], readme_dir: Path) -> str:
+    """The README's data aggregation block: per record (make dagger, make experiment-dagger) its wall time, the
+    answers in words (dagger against bc, which strategy wins) and each strategy after its last round."""
+    lines = []
+    for record in records:
+        results = _load(record, "results.json")
+        page = (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
+        lines += [
+            f"**`make {record.name}`** ({results['n_training_runs']} training runs, "
+            f"{results['settings']['rounds']} rounds of at most {results['settings']['budget']} expert labels, "
+            f"{results['training']['mode']}, target `{results['setting']['target']}`; "
+            f"{_minutes(results['timing']['seconds'])} on this machine; every round, pair and figure: "
+            f"[{page}]({page})):",
+            "",
+            *(f"- {line}" for line in verdicts(results)),
+            "",
+            *last_round_table(results),
+            "",
+        ]
+    return "\n".join(lines).rstrip("\n")
+
+
 def results_page(record: Path) -> str:
     """``docs/results/NAME.md``: the run's full tables and every figure of its record."""
     results, timing = _load(record, "results.json"), _load(record, "timing.json")
@@ -295,6 +319,9 @@ def generated(readme: Path) -> dict[Path, str]:
     experiment = results / EXPERIMENT_RUN
     if (experiment / "results.json").is_file():
         text = replace_block(text, EXPERIMENT_RUN, experiment_block(experiment, readme.parent), readme)
+    daggers = [results / dagger_record(run) for run in (HEADLINE_RUN, EXPERIMENT_RUN)]
+    if daggers := [record for record in daggers if (record / "results.json").is_file()]:
+        text = replace_block(text, DAGGER, dagger_block(daggers, readme.parent), readme)
     files[readme] = text
     return files
 
