@@ -8,8 +8,9 @@ the committed record ``docs/results/NAME/`` (``eval/results.json``, ``timing.jso
 where ``make dagger`` ran, ``dagger/results.json`` with its figure into the record named after its make
 target (``dagger`` for the demo, ``NAME-dagger`` otherwise). Everything is then written from the records:
 a page ``docs/results/RECORD.md`` per record (full tables, every figure), the README's block between
-``<!-- results:headline:begin -->`` and ``<!-- results:headline:end -->`` from the demo's record and its
-``results:experiment`` block from the experiment's. A page
+``<!-- results:headline:begin -->`` and ``<!-- results:headline:end -->`` from the demo's record, its
+``results:experiment`` block from the experiment's and its ``results:dagger`` block from the data aggregation
+records. A page
 without a record is left as it is; ``tests/test_readme.py`` checks that the committed README and pages
 equal what the records give.
 """
@@ -306,7 +307,7 @@ def replace_block(text: str, name: str, body: str, where: Path) -> str:
 
 
 def generated(readme: Path) -> dict[Path, str]:
-    """Every file the records give: path -> text (the README with its headline block replaced)."""
+    """Every file the records give: path -> text (the README with its generated blocks replaced)."""
     results = readme.parent / RESULTS
     files = {}
     for record in sorted(p.parent for p in results.glob("*/results.json")):
@@ -319,8 +320,8 @@ def generated(readme: Path) -> dict[Path, str]:
     experiment = results / EXPERIMENT_RUN
     if (experiment / "results.json").is_file():
         text = replace_block(text, EXPERIMENT_RUN, experiment_block(experiment, readme.parent), readme)
-    daggers = [results / dagger_record(run) for run in (HEADLINE_RUN, EXPERIMENT_RUN)]
-    if daggers := [record for record in daggers if (record / "results.json").is_file()]:
+    records = (results / dagger_record(run) for run in (HEADLINE_RUN, EXPERIMENT_RUN))
+    if daggers := [record for record in records if (record / "results.json").is_file()]:
         text = replace_block(text, DAGGER, dagger_block(daggers, readme.parent), readme)
     files[readme] = text
     return files
