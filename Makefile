@@ -157,7 +157,8 @@ experiment:
 		ACT_STEPS=$(EXPERIMENT_ACT_STEPS) DEMO_HANDOVER="$(EXPERIMENT_HANDOVER)"
 
 # Its data aggregation comparison, from all 5 runs of make experiment (it needs their training stage only):
-# make dagger's strategies, rounds and training on 50 evaluation scenarios of the target per run.
+# make dagger's strategies, rounds and training on 50 evaluation scenarios of the target per run: 113 min alone on
+# 2 cores (README, its data aggregation block).
 experiment-dagger:
 	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=50
 
