@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from caril_policy.dagger.aggregated_dataset import read_round_record
-from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, sampler, setting
+from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, setting, weighting
 from caril_policy.evaluation.analysis.statistics import (
     ALPHA,
     adjust_family,
@@ -89,7 +89,7 @@ def _training(settings: Settings) -> dict:
     """results.json's ``training``: the mode and its settings (the base recipe of the first run)."""
     recipe = base_recipe(settings.runs[0][1])
     entry = {"mode": settings.training, "steps_per_round": settings.steps, "batch_size": recipe["batch_size"]}
-    entry |= {"label_copies": settings.label_copies, "sampler": sampler(settings.label_copies)}
+    entry |= weighting(settings.label_copies)
     if settings.training == "from_scratch":
         rule = "the base run's steps (at least one pass over the aggregate), learning rate and seed; a fresh network"
         return entry | {"rule": rule, "base_steps": recipe["steps"], "seed": "the base run's"}

@@ -57,11 +57,15 @@ EVAL_ARM = "caril"
 TEST_INTERRUPT_ENV = "CARIL_DAGGER_TEST_INTERRUPT"  # "<strategy>:<round>:<stage>": SIGKILL after that stage
 
 
-def sampler(copies: int) -> str:
-    """How lerobot-train draws a round's aggregate: LeRobot's shuffled loader, uniform over its frames (0.6.1's
-    ``EpisodeAwareSampler`` takes no weights), so ``copies`` of each round's labels weight them ``copies`` times."""
-    weighting = "no weighting of rounds" if copies == 1 else f"each round's labels appended {copies} times"
-    return f"uniform over every frame of the aggregate (LeRobot's shuffled loader; {weighting})"
+def weighting(copies: int) -> dict:
+    """How lerobot-train draws a round's aggregate (``label_copies`` and ``sampler``, as every record states it):
+    LeRobot's shuffled loader, uniform over its frames (0.6.1's ``EpisodeAwareSampler`` takes no weights), so
+    ``copies`` of each round's labels weight them ``copies`` times."""
+    how = "no weighting of rounds" if copies == 1 else f"each round's labels appended {copies} times"
+    return {
+        "label_copies": copies,
+        "sampler": f"uniform over every frame of the aggregate (LeRobot's shuffled loader; {how})",
+    }
 
 
 @dataclass(frozen=True)
@@ -369,8 +373,7 @@ def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name:
     if not (here / "dataset").exists():
         record = read_round_record(here / "labels")
         previous = dataset_of(output, run[0], name, r - 1)
-        weighting = {"label_copies": settings.label_copies, "sampler": sampler(settings.label_copies)}
-        append(previous, here / "labels", here / "dataset", repo_id, record | weighting)
+        append(previous, here / "labels", here / "dataset", repo_id, record | weighting(settings.label_copies))
         _interrupt(name, r, "dataset")
     if not (here / "train").exists():
         frames = json.loads((here / "dataset" / "meta" / "info.json").read_text())["total_frames"]
@@ -378,7 +381,9 @@ def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name:
         log(f"{what}: lerobot-train {settings.training}, {plan['steps']} steps on {frames} frames ...")
         warm = settings.seed + 1000 * run_index + r
         seed = base_recipe(run[1])["seed"] if settings.training == "from_scratch" else warm
-        _write_json(here / "training.json", plan | {"seed": seed, "sampler": sampler(settings.label_copies)})
+        _write_json(
+            here / "training.json", plan | {"seed": seed, "sampler": weighting(settings.label_copies)["sampler"]}
+        )
         train_round(
             plan, checkpoint_of(output, run, name, r - 1), run[1], here / "dataset", here / "train", repo_id, seed
         )

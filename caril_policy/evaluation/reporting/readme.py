@@ -105,6 +105,11 @@ def store_records(name: str, run_dir: Path, results: Path) -> None:
         _store([run_dir / "dagger" / file for file in files], results / dagger_record(name))
 
 
+def _page(record: Path, readme_dir: Path) -> str:
+    """The link from the README to a record's results page."""
+    return (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
+
+
 def _setup_line(name: str, results: dict, timing: dict | None) -> str:
     setup = results["setup"]
     return (
@@ -132,7 +137,7 @@ def headline(record: Path, readme_dir: Path) -> str:
     """The README's results: the key arms' departure rates per condition, the summary, one figure, links."""
     results, timing = _load(record, "results.json"), _load(record, "timing.json")
     arms, conditions = key_arms(results), results["conditions"]
-    page = (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
+    page = _page(record, readme_dir)
     lines = [
         _setup_line(record.name, results, timing),
         "",
@@ -166,7 +171,7 @@ def experiment_block(record: Path, readme_dir: Path) -> str:
     and the oracle gate, the primary comparisons and the improved correction's verdict, the link to its page."""
     results, timing = _load(record, "results.json"), _load(record, "timing.json")
     arms = key_arms(results) + ([ORACLE] if ORACLE in results["arms"] else [])
-    page = (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
+    page = _page(record, readme_dir)
     lines = [
         _setup_line(record.name, results, timing),
         "",
@@ -185,7 +190,7 @@ def dagger_block(records: list[Path], readme_dir: Path) -> str:
     lines = []
     for record in records:
         results = _load(record, "results.json")
-        page = (record.parent / f"{record.name}.md").relative_to(readme_dir).as_posix()
+        page = _page(record, readme_dir)
         lines += [
             f"**`make {record.name}`** ({results['n_training_runs']} training runs, "
             f"{results['settings']['rounds']} rounds of at most {results['settings']['budget']} expert labels, "
