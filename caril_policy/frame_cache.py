@@ -159,12 +159,18 @@ def _decode_videos(dataset, key: str, table) -> torch.Tensor:
     return out
 
 
+def _equal_with_nan(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a.is_floating_point() and torch.allclose(a, b, rtol=0.0, atol=0.0, equal_nan=True)
+
+
 def _equal_items(a: dict, b: dict) -> bool:
+    """The same keys, dtypes and values, NaN equal to NaN (caril-dagger's score column is NaN where unscored)."""
     if a.keys() != b.keys():
         return False
     for key, value in b.items():
         if isinstance(value, torch.Tensor):
-            if not (a[key].dtype == value.dtype and torch.equal(a[key], value)):
+            same = a[key].dtype == value.dtype and a[key].shape == value.shape
+            if not (same and (torch.equal(a[key], value) or _equal_with_nan(a[key], value))):
                 return False
         elif a[key] != value:
             return False

@@ -12,6 +12,8 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.aggregate import aggregate_datasets
 from lerobot.datasets.dataset_reader import DatasetReader
 
+from caril_policy.dagger.aggregated_dataset import write_base
+from caril_policy.data.metadata import DAGGER_SCORE_KEY
 from caril_policy.frame_cache import BUDGET_ENV, attach_frame_cache, build_frame_cache
 from caril_policy.lerobot_patches import (
     PINNED,
@@ -111,8 +113,8 @@ def _assert_same_items(cached, plain):
         assert a.keys() == b.keys()
         assert a["task"] == b["task"]
         for key, value in b.items():
-            if key != "task":
-                assert a[key].dtype == value.dtype and torch.equal(a[key], value), key
+            if key != "task":  # dtype and every value, NaN as NaN
+                torch.testing.assert_close(a[key], value, rtol=0, atol=0, equal_nan=True, msg=key)
 
 
 def test_cached_items_are_lerobots_items(steering_dataset):
@@ -145,6 +147,15 @@ def test_cached_episode_subset_and_worker_processes(steering_dataset):
     assert torch.equal(torch.cat([b["index"] for b in batches]), torch.stack([p["index"] for p in plain]))
     images = torch.cat([b["observation.images.front"] for b in batches])
     assert torch.equal(images, torch.stack([p["observation.images.front"] for p in plain]))
+
+
+def test_an_unscored_dagger_aggregate_is_cached(steering_dataset, tmp_path):
+    write_base(steering_dataset.root, tmp_path / "base", "local/base")  # caril-dagger's round 0: scores NaN
+    dataset = LeRobotDataset("local/base", root=tmp_path / "base")
+    plain = _lerobot_items(dataset, range(len(dataset)))
+    assert all(torch.isnan(item[DAGGER_SCORE_KEY]).all() for item in plain)
+    assert attach_frame_cache(dataset, budget_bytes=2**30)
+    _assert_same_items([dataset[i] for i in range(len(dataset))], plain)
 
 
 def test_frame_cache_declines_what_it_cannot_serve(steering_dataset, monkeypatch):
