@@ -158,7 +158,8 @@ experiment:
 
 # Its data aggregation comparison, from all 5 runs of make experiment (it needs their training stage only):
 # make dagger's strategies, rounds and training on 50 evaluation scenarios of the target per run: 113 min alone on
-# 2 cores (README, its data aggregation block).
+# 2 cores (README, its data aggregation block), measured before the frame cache served the rounds' datasets
+# (their training read every frame through LeRobot's reader, ~2x slower).
 experiment-dagger:
 	$(MAKE) dagger DEMO_DIR=outputs/experiment DEMO_RUNS=5 DEMO_SCENARIOS=50
 

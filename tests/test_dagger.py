@@ -17,6 +17,7 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
 
+from caril_policy.caril_metadata import read_caril_metadata
 from caril_policy.dagger import cli as dagger_cli
 from caril_policy.dagger.rounds import TEST_INTERRUPT_ENV, Settings, evaluation_scenarios, round_scenarios
 from caril_policy.dagger.strategies import parse_strategy
@@ -158,6 +159,25 @@ def test_a_round_trains_from_scratch_on_every_frame_of_the_aggregate_with_mirror
     assert train_config["steps"] == max(2, math.ceil(dataset.meta.total_frames / train_config["batch_size"]))
     item = dataset[dataset.meta.total_frames - 1]
     assert item["observation.images.front"].shape == (3, 64, 64) and bool(item[DAGGER_ROUND_KEY] == 1)
+
+
+def test_each_round_measures_both_heads_on_its_new_labels_before_and_after_training(compared):
+    results = json.loads((compared / "results.json").read_text())
+    for name, entry in results["strategies"].items():
+        here = compared / "train" / name.replace(":", "_") / "round_1"
+        fit = json.loads((here / "fit.json").read_text())["label_fit"]
+        labels = LeRobotDataset("local/labels", root=here / "labels")
+        aggregate = LeRobotDataset("local/aggregate", root=here / "dataset")
+        assert fit["frames"] == len(labels) == 2 * entry["rounds"][1]["labels_round"]  # with the mirrored copies
+        assert fit["share_of_batches"] == pytest.approx(COPIES * len(labels) / aggregate.meta.total_frames)
+        limit = 2 / read_caril_metadata(here / "dataset")["steering_scale"]  # both heads clip to [-1, 1]
+        for when in ("before", "after"):
+            assert 0 <= fit[when]["class_accuracy"] <= 1 and 0 < fit[when]["steering_mae"] <= limit
+        assert fit["before"] != fit["after"], name  # a fresh network trained on the aggregate
+        assert entry["rounds"][1]["label_fit"] == {"runs": 1, **fit}
+        train_log = (here / "train.log").read_text()
+        assert "CARIL frame cache for" in train_log and "not cached" not in train_log  # the NaN scores included
+    assert "Did the rounds learn their labels?" in (compared / "report.md").read_text()
 
 
 def test_random_and_confidence_label_different_states_of_the_same_visits(compared):

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from caril_policy.dagger.aggregated_dataset import read_round_record
+from caril_policy.dagger.label_fit import fit_section, fit_sentence, mean_fit
 from caril_policy.dagger.rounds import Settings, base_recipe, round_dir, setting, weighting
 from caril_policy.evaluation.analysis.statistics import (
     ALPHA,
@@ -57,6 +58,7 @@ def collect_results(settings: Settings, output: Path) -> dict:
             outcomes = {run: _read(here[run] / "eval.json") for run in runs}
             training = {run: _read(here[run] / "training.json") for run in runs}
             entry = _round_entry(r, outcomes, records, training) | {k: _mean(v) for k, v in so_far.items()}
+            entry["label_fit"] = _label_fit({run: here[run] / "fit.json" for run in runs})
             entry["vs_start"] = _paired(_departed(outcomes), start)
             tests.append(entry["vs_start"])
             rounds.append(entry)
@@ -75,6 +77,11 @@ def collect_results(settings: Settings, output: Path) -> dict:
         "paired": paired,
         "against_start": {name: entry["rounds"][-1]["vs_start"] for name, entry in strategies.items()},
     }
+
+
+def _label_fit(paths: dict[str, Path]) -> dict | None:
+    """The runs' mean :func:`~caril_policy.dagger.label_fit.label_fit` of a round."""
+    return mean_fit({run: _read(path)["label_fit"] for run, path in paths.items()})
 
 
 def _read(path: Path) -> dict:
@@ -261,6 +268,7 @@ def verdicts(results: dict) -> list[str]:
             f"(dagger {last['dagger']['departures']}/{last['dagger']['n']}, bc {last['bc']['departures']}/"
             f"{last['bc']['n']})."
         )
+        lines += [line for line in [fit_sentence(results)] if line]
     n_tests = len(pairs) + sum(len(e["rounds"]) - 1 for e in results["strategies"].values())
     lines.append(
         f"After the last round ({n_tests} paired tests at {ALPHA}, Benjamini-Hochberg): {_winner(results, last)}."
@@ -324,6 +332,7 @@ def report(results: dict) -> str:
             "",
             *table(results),
             "",
+            *fit_section(results),
             f"![departures against expert labels]({FIGURE})",
             "",
             f"![departures against the expert's burden]({BURDEN_FIGURE})",

@@ -9,8 +9,9 @@ label at most ``budget`` of the visited states with the expert (:mod:`caril_poli
 each with its mirrored copy as caril-prepare makes them -> ``labels/``; (3) append them (``label_copies``
 times: the round's weight in lerobot-train's uniform sampling) to the previous round's dataset ->
 ``dataset/``; (4) train on the whole aggregate with lerobot-train (:func:`training_plan`: ``from_scratch``
-with the base run's recipe, or ``warm_start`` from the last checkpoint) -> ``train/``; (5) evaluate the new
-checkpoint on the target's evaluation scenarios (its ``eval`` stream, never driven by a
+with the base run's recipe, or ``warm_start`` from the last checkpoint) -> ``train/``; (5) measure both heads
+on the new labels before and after that training (:mod:`caril_policy.dagger.label_fit`) -> ``fit.json``; (6)
+evaluate the new checkpoint on the target's evaluation scenarios (its ``eval`` stream, never driven by a
 round) -> ``eval.json``.
 Each stage's output appears (by rename) only when it is complete, so ``--resume`` reruns the first
 missing stage and everything after it; a stage's inputs are the previous stages' files, so a resumed
@@ -18,7 +19,7 @@ run writes the same datasets as an uninterrupted one.
 
 Layout of ``output``: ``settings.json``; ``base/`` (round 0: the training split with the provenance
 columns, shared by every run); and per run ``<run>/initial_eval.json`` (its starting checkpoint, shared
-by all strategies) and ``<run>/<strategy>/round_<r>/{labels,dataset,train,eval.json}``. Every run drives
+by all strategies) and ``<run>/<strategy>/round_<r>/{labels,dataset,train,fit.json,eval.json}``. Every run drives
 the same roads and is evaluated on the same scenarios, so outcomes pair by (run, scenario).
 """
 
@@ -40,6 +41,7 @@ from lerobot.datasets import LeRobotDataset
 
 from caril_policy.caril_metadata import write_text_atomic
 from caril_policy.dagger.aggregated_dataset import append, read_round_record, write_base, write_labels
+from caril_policy.dagger.label_fit import label_fit
 from caril_policy.dagger.strategies import Strategy, expert_visits, parse_strategy, policy_visits
 from caril_policy.evaluation.checkpoints import trained_world
 from caril_policy.evaluation.closed_loop.arms import CarilArm, load_policy
@@ -388,6 +390,10 @@ def _run_round(settings: Settings, output: Path, noise: dict, indexed_run, name:
             plan, checkpoint_of(output, run, name, r - 1), run[1], here / "dataset", here / "train", repo_id, seed
         )
         _interrupt(name, r, "train")
+    if not (here / "fit.json").exists():
+        before, after = checkpoint_of(output, run, name, r - 1), checkpoint_of(output, run, name, r)
+        fit = label_fit(before, after, here / "labels", here / "dataset", settings.label_copies)
+        _write_json(here / "fit.json", {"label_fit": fit})
     if not (here / "eval.json").exists():
         result = evaluate(settings, checkpoint_of(output, run, name, r), run_index)
         _write_json(here / "eval.json", result)
