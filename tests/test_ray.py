@@ -266,6 +266,10 @@ def test_caril_collect_on_ray_reports_a_lost_job_keeps_the_finished_ones_and_res
     assert not staging.exists()
 
 
+def _numbers(fit: dict) -> list[float]:
+    return [fit["frames"], fit["share_of_batches"], *fit["before"].values(), *fit["after"].values()]
+
+
 def test_caril_dagger_on_ray_names_a_lost_chain_and_resumed_gives_the_local_runs_results(
     trained, ray_address, tmp_path
 ):
@@ -285,7 +289,17 @@ def test_caril_dagger_on_ray_names_a_lost_chain_and_resumed_gives_the_local_runs
     results = [json.loads((out / "results.json").read_text()) for out in (local, on_ray)]
     for result in results:
         result.pop("timing")  # the failed try wrote no results.json, so its seconds are not counted
+    fits = [
+        [_numbers(r.pop("label_fit")) for s in res["strategies"].values() for r in s["rounds"][1:]] for res in results
+    ]
     assert results[0] == results[1]
+    # Ray's workers run torch on one thread, which rounds its float sums differently: the errors agree to rounding,
+    # and the accuracy of a network trained 2 steps (near-tied logits) to a few frames
+    assert len(fits[0]) == 2
+    for (frames, share, *errors), (frames_ray, share_ray, *errors_ray) in zip(*fits, strict=True):
+        assert (frames, share) == (frames_ray, share_ray), fits
+        assert errors[0::2] == pytest.approx(errors_ray[0::2], rel=1e-3), fits
+        assert errors[1::2] == pytest.approx(errors_ray[1::2], abs=0.1), fits
     evaluations = sorted(p.relative_to(local).as_posix() for p in local.rglob("*eval.json"))
     assert len(evaluations) == 3  # the start and one round of each strategy
     for name in evaluations:  # the same bytes but for the output directory in the checkpoints' paths
